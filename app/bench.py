@@ -387,9 +387,12 @@ def bench_loop(
     """One real-time trial through the runtime (which runs the canary beside every trial
     and judges the loop's missed deadlines against it), recorded to ``name``.mcap (a
     recording is never overwritten, so each run names its own)."""
-    from controller.trial import TrialRequest, run_trial
+    from controller.spec import TrialSpec
+    from controller.tasks import Task
+    from controller.trial import HeadlessTrial, run_trial
 
-    req = TrialRequest("hemiplegic", 1, "LG", 1.0, duration_s, seed=1, subject_code="BENCH")
+    spec = TrialSpec(Task.LG, 1.0)
+    req = HeadlessTrial(spec, duration_s, subject_seed=1, seed=1, subject_code="BENCH")
     stolen_before = cpu_steal()
     summary = run_trial(cfg, req, out_dir / f"{name}.mcap")
     host_steal = steal_pct(stolen_before, cpu_steal())

@@ -232,7 +232,8 @@ def _cmd_trial(args: argparse.Namespace) -> int:
     import json
 
     from controller.config import load_config
-    from controller.trial import TrialRequest, run_trial
+    from controller.spec import TrialSpec, TrialSpecError
+    from controller.trial import HeadlessTrial, run_trial
 
     cfg = load_config(args.config)
     if args.device is not None and args.device != cfg.device:
@@ -248,20 +249,26 @@ def _cmd_trial(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.suffix != ".mcap":
         raise UsageError(f"--out must name a .mcap file, got {out}")
-    req = TrialRequest(
+    try:
+        spec = TrialSpec(
+            task=args.task,
+            speed_mps=args.speed,
+            incline_deg=incline,
+            adapt=not args.no_adapt,
+            replay=not args.no_replay,
+            # Left out: the configured [heel_strikes] source.
+            heel_strikes=args.heel_strikes,
+            assist=not args.transparent,
+        )
+    except TrialSpecError as exc:
+        raise UsageError(f"--{exc.field.replace('_', '-')}: {exc.sentence}") from None
+    req = HeadlessTrial(
+        spec,
+        duration_s=args.duration,
         population=args.population,
         subject_seed=args.subject_seed,
-        task=args.task,
-        speed_mps=args.speed,
-        duration_s=args.duration,
-        incline_deg=incline,
-        adapt=not args.no_adapt,
-        replay=not args.no_replay,
-        # Left out: the configured [heel_strikes] source.
-        heel_strikes=args.heel_strikes or cfg.heel_strikes.source,
         seed=args.subject_seed,
         subject_code=f"SIM-{args.population[:4].upper()}-{args.subject_seed}",
-        assist=not args.transparent,
     )
     summary = run_trial(cfg, req, out)
     brief = {

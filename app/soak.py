@@ -20,7 +20,9 @@ from typing import Any
 
 from controller.config import Config
 from controller.recording import count_messages
-from controller.trial import TrialRequest, run_trials
+from controller.spec import TrialSpec
+from controller.tasks import Task
+from controller.trial import HeadlessTrial, run_trials
 
 TASKS = (("LG", 1.0, 0.0), ("RA", 0.8, 5.0), ("RD", 0.6, 5.0))
 PROCESSES = ("controller", "adaptation", "server")
@@ -40,22 +42,18 @@ def soak(
     out.mkdir(parents=True, exist_ok=True)
     deadline = time.monotonic() + minutes * 60.0
 
-    def plan() -> Iterator[tuple[TrialRequest, Path]]:
+    def plan() -> Iterator[tuple[HeadlessTrial, Path]]:
         k = 0
         while time.monotonic() < deadline - 3.0:
             remaining = deadline - time.monotonic()
             duration = max(5.0, min(trial_s, remaining - 2.0))
             task, speed, incline = TASKS[k % len(TASKS)]
-            req = TrialRequest(
-                "hemiplegic",
-                k % 5,
-                task,
-                speed,
+            req = HeadlessTrial(
+                TrialSpec(Task(task), speed, incline),
                 duration,
-                incline_deg=incline,
+                subject_seed=k % 5,
                 seed=k,
                 subject_code=f"SOAK-{k % 5}",
-                trial_id=str(k),
             )
             yield req, out / f"soak-{k:04d}.mcap"
             k += 1

@@ -28,7 +28,7 @@ from typing import Any
 from controller.adaptation import SideAdapter
 from controller.config import Config
 from controller.devices import DeviceLink
-from controller.messages import HeelStrikeSource, TelemetryBatch, TrialPlan, TrialStarted
+from controller.messages import TelemetryBatch, TrialPlan, TrialStarted
 from controller.runtime import (
     EStopLatched,
     NotRunning,
@@ -37,6 +37,7 @@ from controller.runtime import (
     StartFailed,
     TrialResult,
 )
+from controller.spec import TrialSpec
 
 log = logging.getLogger(__name__)
 #: How long a server's shutdown waits for the runtime to finish loading or closing.
@@ -154,13 +155,7 @@ class Supervisor:
             trial = {
                 "id": plan.trial_id,
                 "elapsed_s": round(elapsed, 1) if elapsed is not None else 0.0,
-                "task": plan.task,
-                "speed_mps": plan.speed_mps,
-                "incline_deg": plan.incline_deg,
-                "adapt": plan.adapt,
-                "replay": plan.method == "manifold_replay",
-                "assist": plan.assist,
-                "heel_strikes": plan.heel_strikes.value,
+                **plan.spec.record(),
             }
         device = rt.device.status().as_dict()
         if not self._opened.is_set():
@@ -206,21 +201,16 @@ class Supervisor:
         trial_id: int,
         subject_code: str,
         session_id: int,
-        task: str,
-        speed_mps: float,
-        incline_deg: float,
-        adapt: bool,
-        replay: bool,
-        heel_strikes: str,
+        spec: TrialSpec,
         snapshots: list[bytes] | tuple[bytes, ...] | None,
         *,
-        assist: bool = True,
         zero_offsets_deg: tuple[float, float] = (0.0, 0.0),
         requested_at: float | None = None,
         donning: int | None = None,
         heel_strike_calibration: tuple[float, float] | None = None,
     ) -> TrialStarted | TrialResult:
-        """Start a reserved trial (see :meth:`reserve`)."""
+        """Start a reserved trial (see :meth:`reserve`); ``spec`` as the clinic validated it
+        (a spec without a heel-strike source gets the configured one)."""
         seed = subject_seed(subject_code)
         snaps = (snapshots[0], snapshots[1]) if snapshots and len(snapshots) == 2 else None
         heads = None
@@ -229,14 +219,8 @@ class Supervisor:
             heads = ((restored[0].w, restored[0].b), (restored[1].w, restored[1].b))
         plan = TrialPlan(
             trial_id=trial_id,
-            task=task,
-            speed_mps=speed_mps,
-            incline_deg=incline_deg,
+            spec=spec.with_source(self.cfg.heel_strikes.source),
             duration_s=self.max_trial_s,
-            adapt=adapt,
-            assist=assist,
-            method="manifold_replay" if replay else "no_replay",
-            heel_strikes=HeelStrikeSource.parse(heel_strikes),
             out=str(self.recordings_dir / f"trial-{trial_id:06d}.mcap"),
             subject_code=subject_code,
             session_id=str(session_id),

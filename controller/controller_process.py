@@ -203,8 +203,10 @@ def run_plan(
     """One trial on this process's warm models; the summary. ``keeper``: the bus kept
     between trials (None: open and close the bus for this trial)."""
     plan = cmd.plan
-    bus_cfg: CanConfig = plan.extra["bus"]
-    has_truth = bool(plan.extra.get("has_truth", False))
+    if plan.bus is None:
+        raise ValueError("the trial's plan names no bus (the runtime sets it)")
+    bus_cfg: CanConfig = plan.bus
+    has_truth = plan.has_truth
     out = Path(plan.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     t_begin = time.monotonic()
@@ -242,7 +244,7 @@ def run_plan(
                     }
                 ),
                 zero_offsets_deg=json.dumps(list(plan.zero_offsets_deg)),
-                assist=str(plan.assist).lower(),
+                assist=str(plan.spec.assist).lower(),
                 heel_strikes=plan.heel_strikes.value,
                 device=describe_bus(bus_cfg),
             ),
@@ -252,13 +254,9 @@ def run_plan(
         if plan.heel_strikes is HeelStrikeSource.KINEMATIC:
             detectors = [KinematicHeelStrikeDetector(cfg.control.rate_hz) for _ in SIDES]
         spec = LoopSpec(
-            plan.task,
-            plan.speed_mps,
+            plan.spec,
             plan.duration_s,
-            adapt=plan.adapt,
-            heel_strikes=plan.heel_strikes.value,
-            task_label=f"{plan.task} {plan.speed_mps:.1f}",
-            assist=plan.assist,
+            task_label=f"{plan.spec.task} {plan.spec.speed_mps:.1f}",
             zero_offsets_deg=plan.zero_offsets_deg,
             trial_id=plan.trial_id,
             label_offset_fraction=label_offset(cfg, plan),
@@ -274,8 +272,8 @@ def run_plan(
             exo,
             models,
             profiles,
-            adapt_jobs=jobs if plan.adapt else None,
-            adapt_results=results if plan.adapt else None,
+            adapt_jobs=jobs if plan.spec.adapt else None,
+            adapt_results=results if plan.spec.adapt else None,
             recorder=recorder,
             detectors=detectors,
             estop=estop,
@@ -473,14 +471,9 @@ def _relay_estop(estop: Flag, exo: CanExoskeleton, done: threading.Event) -> Non
 def _plan_json(plan: TrialPlan) -> dict[str, Any]:
     return {
         "trial_id": plan.trial_id,
-        "task": plan.task,
-        "speed_mps": plan.speed_mps,
-        "incline_deg": plan.incline_deg,
+        **plan.spec.record(),
+        "method": plan.spec.method,
         "duration_s": plan.duration_s,
-        "adapt": plan.adapt,
-        "assist": plan.assist,
-        "method": plan.method,
-        "heel_strikes": plan.heel_strikes.value,
         "subject_code": plan.subject_code,
         "session_id": plan.session_id,
         "zero_offsets_deg": list(plan.zero_offsets_deg),

@@ -52,6 +52,7 @@ from controller.messages import (
     UpdateReport,
 )
 from controller.safety import InputGuard, InputLimits, InputStatus, TorqueGuard
+from controller.spec import TrialSpec
 from controller.stats import LabelPhaseError, LoopStats
 from controller.torque import TorqueProfiles
 
@@ -85,14 +86,12 @@ class EventSource(Protocol):
 
 @dataclass(frozen=True)
 class LoopSpec:
-    task: str
-    speed_mps: float
+    """One trial as the loop runs it: the clinician's spec, whole, and the loop's own."""
+
+    #: The trial as asked for (its heel-strike source resolved).
+    trial: TrialSpec
     duration_s: float
-    adapt: bool = True
-    heel_strikes: str = "force-plate"  # or "footswitch" / "kinematic"
     task_label: str = ""
-    #: False: a transparent trial - estimation and adaptation run, torque stays zero.
-    assist: bool = True
     #: Kinematic heel strikes only: the heel strike follows the detected flexion peak by
     #: this fraction of the stride (fitted on able-bodied data); None: labels are the
     #: events as they arrive (force plate, footswitch).
@@ -107,6 +106,27 @@ class LoopSpec:
     #: reading: the estimator sees hip angles referenced to neutral standing.
     zero_offsets_deg: tuple[float, float] = (0.0, 0.0)
     trial_id: int = 0
+
+    @property
+    def task(self) -> str:
+        return self.trial.task.value
+
+    @property
+    def speed_mps(self) -> float:
+        return self.trial.speed_mps
+
+    @property
+    def adapt(self) -> bool:
+        return self.trial.adapt
+
+    @property
+    def assist(self) -> bool:
+        """False: a transparent trial - estimation and adaptation run, torque stays zero."""
+        return self.trial.assist
+
+    @property
+    def heel_strikes(self) -> str:
+        return self.trial.source.value
 
 
 class Recorder(Protocol):

@@ -21,11 +21,15 @@ API, the runtime and the page alike.
 from __future__ import annotations
 
 import enum
-from dataclasses import dataclass, field
-from typing import Any, Final, Protocol, TypeAlias
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Final, Protocol, TypeAlias
 
 import numpy as np
 from numpy.typing import NDArray
+
+if TYPE_CHECKING:
+    from controller.config import CanConfig
+    from controller.spec import TrialSpec
 
 FloatArray = NDArray[np.float64]
 SIDES: Final = ("left", "right")
@@ -225,17 +229,13 @@ class TelemetryBatch:
 # --- controller commands ----------------------------------------------------------------
 @dataclass(frozen=True)
 class TrialPlan:
-    """What one trial is: everything the warm controller needs to run it."""
+    """What one trial is: the clinician's :class:`~controller.spec.TrialSpec`, whole, and
+    what the runtime adds to run it on the warm controller."""
 
     trial_id: int
-    task: str
-    speed_mps: float
-    incline_deg: float
+    #: The trial as asked for, its heel-strike source resolved (never None here).
+    spec: TrialSpec
     duration_s: float
-    adapt: bool = True
-    assist: bool = True
-    method: str = "manifold_replay"
-    heel_strikes: HeelStrikeSource = HeelStrikeSource.FORCE_PLATE
     out: str = ""
     subject_code: str = "SIM"
     session_id: str = "0"
@@ -255,7 +255,14 @@ class TrialPlan:
     #: the flexion maximum to heel contact, fraction of the stride, per side); None: the
     #: able-bodied offset.
     heel_strike_calibration: tuple[float, float] | None = None
-    extra: dict[str, Any] = field(default_factory=dict)
+    #: How the controller process reaches the bus (set by the runtime from its device).
+    bus: CanConfig | None = None
+    #: The device reports the simulated truth (phase, torque) beside its readings.
+    has_truth: bool = False
+
+    @property
+    def heel_strikes(self) -> HeelStrikeSource:
+        return self.spec.source
 
 
 @dataclass(frozen=True)

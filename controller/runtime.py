@@ -89,9 +89,15 @@ from controller.messages import (
     WorkerError,
 )
 from controller.realtime import observed_scheduling
+from controller.spec import TrialSpec
+from controller.tasks import Task
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
+
+#: What a bring-up step (zeroing, the direction check) asks of the simulated device: the
+#: patient standing in level-ground shoes, nothing adapted.
+BRING_UP_SPEC = TrialSpec(Task.LG, 1.0, adapt=False)
 
 #: How long a start may take before it is given up (bus absent, motor silent, ...).
 START_TIMEOUT_S = 10.0
@@ -597,8 +603,8 @@ class Runtime:
             if self._estop.is_set():
                 return self._finish_without_start(trial, TrialState.ABORTED, "e-stop")
             self._check_workers()
-            if self.with_adaptation and plan.adapt:
-                self._reset_adaptation(plan.method, snapshots)
+            if self.with_adaptation and plan.spec.adapt:
+                self._reset_adaptation(plan.spec.method, snapshots)
             t_prep = time.monotonic()
             try:
                 trial.connection = self.device.prepare(plan)
@@ -638,10 +644,7 @@ class Runtime:
 
     def _with_connection(self, plan: TrialPlan, trial: _Trial) -> TrialPlan:
         assert trial.connection is not None
-        extra = dict(plan.extra)
-        extra["bus"] = trial.connection.bus
-        extra["has_truth"] = trial.connection.has_truth
-        return replace(plan, extra=extra)
+        return replace(plan, bus=trial.connection.bus, has_truth=trial.connection.has_truth)
 
     def _check_workers(self) -> None:
         if self.controller.process is None or not self.controller.process.is_alive():
@@ -760,11 +763,8 @@ class Runtime:
         try:
             plan = TrialPlan(
                 trial_id=0,
-                task="LG",
-                speed_mps=1.0,
-                incline_deg=0.0,
+                spec=BRING_UP_SPEC.with_source(self.cfg.heel_strikes.source),
                 duration_s=60.0,
-                adapt=False,
                 subject_seed=subject_seed,
                 donning=donning,
             )
@@ -838,7 +838,9 @@ class Runtime:
                 return  # another thread is ending it already
             trial.finishing = True
         summary = dict(msg.summary)
-        snap = self.snapshot(timeout_s=3.0) if trial.plan.adapt and self.with_adaptation else None
+        snap = (
+            self.snapshot(timeout_s=3.0) if trial.plan.spec.adapt and self.with_adaptation else None
+        )
         snapshots = snap.blobs if snap is not None else (trial.latest_snapshot or trial.snapshots)
         bins = snap.bins if snap is not None else (0, 0)
         summary["device"] = self._device_report(trial, summary)
@@ -1025,7 +1027,7 @@ class Runtime:
                 self.faults.append((time.time(), f"adaptation process exited ({ad.exitcode})"))
                 trial = self._trial
                 snaps = trial.latest_snapshot or trial.snapshots if trial is not None else None
-                method = trial.plan.method if trial is not None else "manifold_replay"
+                method = trial.plan.spec.method if trial is not None else "manifold_replay"
                 try:
                     self._start_adaptation(snaps, method)
                 except Exception:
@@ -1035,7 +1037,7 @@ class Runtime:
             if (
                 trial is not None
                 and trial.started_at is not None
-                and trial.plan.adapt
+                and trial.plan.spec.adapt
                 and time.monotonic() - last_snap > SNAPSHOT_EVERY_S
             ):
                 last_snap = time.monotonic()

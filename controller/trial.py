@@ -19,42 +19,30 @@ from typing import Any
 
 from controller.config import Config
 from controller.controller_process import rss_mb
-from controller.messages import HeelStrikeSource, TrialPlan, TrialStarted
+from controller.messages import TrialPlan, TrialStarted
 from controller.runtime import Runtime, TrialResult
+from controller.spec import TrialSpec
 
 
 @dataclass(frozen=True)
-class TrialRequest:
-    population: str
-    subject_seed: int
-    task: str
-    speed_mps: float
+class HeadlessTrial:
+    """A trial without the clinic: its :class:`~controller.spec.TrialSpec` and what a
+    script chooses beside it (how long, which simulated patient, the ids it is filed
+    under)."""
+
+    spec: TrialSpec
     duration_s: float
-    incline_deg: float = 0.0
-    adapt: bool = True
-    replay: bool = True
-    heel_strikes: str = "force-plate"
+    population: str = "hemiplegic"
+    subject_seed: int = 0
     seed: int = 0
     subject_code: str = "SIM"
     session_id: str = "0"
-    trial_id: str = "0"
-    assist: bool = True
 
-    @property
-    def method(self) -> str:
-        return "manifold_replay" if self.replay else "no_replay"
-
-    def plan(self, out: Path, trial_id: int = 0) -> TrialPlan:
+    def plan(self, cfg: Config, out: Path, trial_id: int = 0) -> TrialPlan:
         return TrialPlan(
             trial_id=trial_id,
-            task=self.task,
-            speed_mps=self.speed_mps,
-            incline_deg=self.incline_deg,
+            spec=self.spec.with_source(cfg.heel_strikes.source),
             duration_s=self.duration_s,
-            adapt=self.adapt,
-            assist=self.assist,
-            method=self.method,
-            heel_strikes=HeelStrikeSource.parse(self.heel_strikes),
             out=str(out),
             subject_code=self.subject_code,
             session_id=self.session_id,
@@ -81,12 +69,12 @@ def _finish(runtime: Runtime, result: TrialResult, out: Path) -> dict[str, Any]:
 
 
 def run_one(
-    runtime: Runtime, req: TrialRequest, out: Path, trial_id: int, stop: threading.Event
+    runtime: Runtime, req: HeadlessTrial, out: Path, trial_id: int, stop: threading.Event
 ) -> dict[str, Any]:
     """One trial on an open runtime, to its end (duration, fault, or ``stop``)."""
     runtime.reserve()
     requested = time.monotonic()
-    started = runtime.start(req.plan(out, trial_id), requested_at=requested)
+    started = runtime.start(req.plan(runtime.cfg, out, trial_id), requested_at=requested)
     interrupted = False
     if isinstance(started, TrialStarted):
         try:
@@ -108,7 +96,7 @@ def run_one(
 
 
 def run_trials(
-    cfg: Config, trials: Iterable[tuple[TrialRequest, Path]], stop: threading.Event | None = None
+    cfg: Config, trials: Iterable[tuple[HeadlessTrial, Path]], stop: threading.Event | None = None
 ) -> Iterator[dict[str, Any]]:
     """Trials back to back on one warm runtime; yields each summary."""
     stop = stop or threading.Event()
@@ -123,7 +111,7 @@ def run_trials(
 
 
 def run_trial(
-    cfg: Config, req: TrialRequest, out: Path, shutdown: threading.Event | None = None
+    cfg: Config, req: HeadlessTrial, out: Path, shutdown: threading.Event | None = None
 ) -> dict[str, Any]:
     """``hipexo trial``: one trial on a runtime of its own."""
     stop = shutdown or threading.Event()

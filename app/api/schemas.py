@@ -9,6 +9,7 @@ from pydantic import BaseModel, ConfigDict, Field, create_model
 
 from controller.config import ClinicConfig
 from controller.messages import TrialState
+from controller.spec import TrialSpec
 from controller.tasks import TASK_TABLE, Task
 
 
@@ -54,7 +55,9 @@ class SessionPublic(BaseModel):
     )
 
 
-class _TrialBody(Strict):
+class TrialBody(Strict):
+    """What every per-task trial body has; :meth:`spec` is the trial it asks for."""
+
     adapt: bool = True
     replay: bool = True
     assist: bool = Field(
@@ -72,14 +75,20 @@ class _TrialBody(Strict):
         "the visit was zeroed after its last trial",
     )
 
+    def spec(self) -> TrialSpec:
+        """The trial this body asks for (every field but ``redonned``, which is about the
+        visit, not the trial)."""
+        values = self.model_dump(exclude={"redonned"})
+        return TrialSpec(**values)
 
-def trial_create_models(clinic: ClinicConfig) -> tuple[type[_TrialBody], ...]:
+
+def trial_create_models(clinic: ClinicConfig) -> tuple[type[TrialBody], ...]:
     """One trial body per task, its speed and incline limits those of ``[clinic]``.
 
     In the OpenAPI schema they are a ``oneOf`` discriminated by ``task``, so a schema-valid
     body is always within the clinical limits (no 422 for a body the schema allows).
     """
-    models: list[type[_TrialBody]] = []
+    models: list[type[TrialBody]] = []
     for task, info in TASK_TABLE.items():
         lo, hi = clinic.speed_limits(task.value)
         speed = (float, Field(ge=lo, le=hi, description=f"treadmill speed, {lo}-{hi} m/s"))
@@ -97,7 +106,7 @@ def trial_create_models(clinic: ClinicConfig) -> tuple[type[_TrialBody], ...]:
         tag: Any = Literal[task.value]
         model = create_model(
             f"TrialCreate{task.value}",
-            __base__=_TrialBody,
+            __base__=TrialBody,
             __doc__=f"A {info.title} ({task.value}) trial.",
             task=(tag, Field(description=info.title)),
             speed_mps=speed,
@@ -129,6 +138,11 @@ class TrialPublic(BaseModel):
         default="assisted", description="transparent: no torque commanded (assist false)"
     )
     heel_strikes: str
+    spec: dict[str, Any] | None = Field(
+        default=None,
+        description="the whole trial as it was asked for (every option); null for trials "
+        "stored before trials kept it",
+    )
     state: TrialState
     label_phase_rmse_pct: float | None = Field(
         default=None,

@@ -24,6 +24,7 @@ from app.db.models import Trial
 from app.supervisor import EStopLatched, NotRunning, RuntimeBusy, StartFailed, Supervisor
 from controller.messages import HeelStrikeSource, TrialState
 from controller.safety import torque_limit_nm
+from controller.spec import TrialSpec, TrialSpecError
 
 __all__ = ["Clinic", "DatabaseUnavailable", "InsufficientStorage", "RuntimeUnavailable"]
 
@@ -71,22 +72,13 @@ class Clinic(Visits):
         self.store.check_space(sup.cfg.storage, sup.cfg.clinic.max_trial_s)
 
     # --- trials ---------------------------------------------------------------------
-    def start_trial(
-        self,
-        session_id: int,
-        task: str,
-        speed_mps: float,
-        incline_deg: float,
-        adapt: bool,
-        replay: bool,
-        heel_strikes: str | None,
-        assist: bool = True,
-        redonned: bool = False,
-    ) -> int:
-        """Start a trial; returns its id once its 100 Hz loop has ticked.
+    def start_trial(self, session_id: int, spec: TrialSpec, redonned: bool = False) -> int:
+        """Start ``spec`` in a visit; returns the trial's id once its 100 Hz loop has ticked.
 
-        ``heel_strikes`` None: the configured ``[heel_strikes] source`` (what the lab set
-        up holds unless the clinician chose otherwise for this trial).
+        The spec is checked against the clinic's limits here, once, for every caller (API,
+        page, scripts); a spec without a heel-strike source gets the configured
+        ``[heel_strikes] source`` (what the lab set up holds unless the clinician chose
+        otherwise for this trial).
         ``redonned``: the cuffs were put on again since the last trial, so the visit's
         zero is stale - refused (Conflict) unless Zero was done after the last trial.
         Kinematic heel strikes use the subject's stored calibration of this task, from
@@ -98,8 +90,11 @@ class Clinic(Visits):
         never enables the motors and ends ``aborted``.
         """
         requested = time.monotonic()
-        if heel_strikes is None:
-            heel_strikes = HeelStrikeSource.parse(self.supervisor.cfg.heel_strikes.source).value
+        try:
+            spec = spec.check(self.supervisor.cfg.clinic)
+        except TrialSpecError as exc:
+            raise crud.InvalidInput(exc.sentence, field=exc.field) from None
+        spec = spec.with_source(self.supervisor.cfg.heel_strikes.source)
         with self.sessions() as db:
             sess = crud.get_session(db=db, session_id=session_id)
             if sess.closed_at is not None:
@@ -124,35 +119,15 @@ class Clinic(Visits):
                 snapshots = self._snapshots_for(db, session_id)
                 zero = (sess.zero_left_deg or 0.0, sess.zero_right_deg or 0.0)
                 donning = crud.donning_id(sess)
-                calibration = self._calibration_for(
-                    db, sess.subject_id, heel_strikes, task, speed_mps, incline_deg
-                )
-                trial = crud.create_trial(
-                    db=db,
-                    session_id=session_id,
-                    task=task,
-                    speed_mps=speed_mps,
-                    incline_deg=incline_deg,
-                    adapt=adapt,
-                    replay=replay,
-                    heel_strikes=heel_strikes,
-                    assist=assist,
-                )
+                calibration = self._calibration_for(db, sess.subject_id, spec)
+                trial = crud.create_trial(db=db, session_id=session_id, spec=spec)
                 crud.audit(
                     db=db,
                     action="trial_start",
                     subject_id=subject.id,
                     session_id=session_id,
                     trial_id=trial.id,
-                    detail={
-                        "task": task,
-                        "speed_mps": speed_mps,
-                        "incline_deg": incline_deg,
-                        "adapt": adapt,
-                        "replay": replay,
-                        "assist": assist,
-                        "heel_strikes": heel_strikes,
-                    },
+                    detail=spec.record(),
                 )
                 db.commit()
                 trial_id, code = trial.id, subject.code
@@ -164,14 +139,8 @@ class Clinic(Visits):
                 trial_id,
                 code,
                 session_id,
-                task,
-                speed_mps,
-                incline_deg,
-                adapt,
-                replay,
-                heel_strikes,
+                spec,
                 snapshots,
-                assist=assist,
                 zero_offsets_deg=zero,
                 requested_at=requested,
                 donning=donning,
@@ -202,15 +171,14 @@ class Clinic(Visits):
 
     @staticmethod
     def _calibration_for(
-        db: Session, subject_id: int, heel_strikes: str, task: str, speed: float, incline: float
+        db: Session, subject_id: int, spec: TrialSpec
     ) -> tuple[float, float] | None:
         from controller.gait_events import task_key
 
-        if heel_strikes != "kinematic":
+        if spec.heel_strikes is not HeelStrikeSource.KINEMATIC:
             return None
-        row = crud.latest_heel_strike_calibration(
-            db=db, subject_id=subject_id, task=task_key(task, speed, incline)
-        )
+        key = task_key(spec.task.value, spec.speed_mps, spec.incline_deg)
+        row = crud.latest_heel_strike_calibration(db=db, subject_id=subject_id, task=key)
         return None if row is None else (row.left_offset_fraction, row.right_offset_fraction)
 
     def calibrate_heel_strikes(self, trial_id: int) -> dict[str, Any]:

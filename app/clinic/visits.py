@@ -290,6 +290,7 @@ def _trial_dict(_db: Session, t: Trial) -> dict[str, Any]:
         "ended_at": t.ended_at.isoformat() if t.ended_at else None,
         "summary": t.summary,
         "fault": t.fault,
+        "spec": t.spec,
     }
 
 

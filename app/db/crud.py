@@ -26,8 +26,6 @@ from sqlalchemy.orm import Session as OrmSession
 from app.db.actor import current_actor
 from app.db.models import (
     FINAL_TRIAL_STATES,
-    HEEL_STRIKE_SOURCES,
-    TASKS,
     AuditLog,
     HeelStrikeCalibration,
     Recording,
@@ -38,6 +36,7 @@ from app.db.models import (
     utcnow,
 )
 from controller.adaptation import SnapshotError, check_snapshot
+from controller.spec import TrialSpec
 
 SUBJECT_CODE_RE = re.compile(r"^[A-Za-z0-9_-]{1,32}$")
 AUDIT_ACTION_RE = re.compile(r"^[a-z][a-z0-9_]{0,31}$")
@@ -321,45 +320,25 @@ def latest_heel_strike_calibration(
 # --------------------------------------------------------------------------- trials
 
 
-def create_trial(
-    *,
-    db: OrmSession,
-    session_id: int,
-    task: str,
-    speed_mps: float,
-    incline_deg: float,
-    adapt: bool,
-    replay: bool,
-    heel_strikes: str = "force-plate",
-    assist: bool = True,
-) -> Trial:
-    """A new ``running`` trial in an open session."""
+def create_trial(*, db: OrmSession, session_id: int, spec: TrialSpec) -> Trial:
+    """A new ``running`` trial of ``spec`` (checked, its heel-strike source resolved) in an
+    open session."""
     session = get_session(db=db, session_id=session_id)
-    if task not in TASKS:
-        raise InvalidInput(f"must be one of {', '.join(TASKS)}, got {task!r}", field="task")
-    speed = _require_float(speed_mps, "speed_mps")
-    if speed < 0:
-        raise InvalidInput(f"must be >= 0, got {speed}", field="speed_mps")
-    incline = _require_float(incline_deg, "incline_deg")
-    if heel_strikes not in HEEL_STRIKE_SOURCES:
-        raise InvalidInput(
-            f"must be one of {', '.join(HEEL_STRIKE_SOURCES)}, got {heel_strikes!r}",
-            field="heel_strikes",
-        )
-    adapt = _require_bool(adapt, "adapt")
-    replay = _require_bool(replay, "replay")
-    assist = _require_bool(assist, "assist")
+    if not isinstance(spec, TrialSpec) or spec.heel_strikes is None:
+        msg = "a trial needs a checked spec with its heel-strike source"
+        raise InvalidInput(msg, field="spec")
     if session.closed_at is not None:
         raise Conflict(f"session {session.id} is closed", field="session_id")
     trial = Trial(
         session_id=session.id,
-        task=task,
-        speed_mps=speed,
-        incline_deg=incline,
-        adapt=adapt,
-        replay=replay,
-        assist=assist,
-        heel_strikes=heel_strikes,
+        task=spec.task.value,
+        speed_mps=spec.speed_mps,
+        incline_deg=spec.incline_deg,
+        adapt=spec.adapt,
+        replay=spec.replay,
+        assist=spec.assist,
+        heel_strikes=spec.heel_strikes.value,
+        spec=spec.record(),
         state="running",
         started_at=utcnow(),
     )

@@ -171,6 +171,9 @@ class Trial(Base):
     ended_at: Mapped[datetime | None] = mapped_column(default=None)
     summary: Mapped[dict[str, Any] | None] = mapped_column(default=None)
     fault: Mapped[str | None] = mapped_column(Text, default=None)
+    #: The whole trial as asked for (``TrialSpec.record()``): every option, including those
+    #: without a column of their own. None for trials stored before it existed.
+    spec: Mapped[dict[str, Any] | None] = mapped_column(default=None)
 
     session: Mapped[Session] = relationship(back_populates="trials")
     recording: Mapped[Recording | None] = relationship(back_populates="trial")

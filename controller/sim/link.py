@@ -141,11 +141,11 @@ class SimLink:
         spec = DeviceSpec(
             population=plan.population,
             subject_seed=plan.subject_seed,
-            task=plan.task,
-            speed_mps=plan.speed_mps,
+            task=plan.spec.task.value,
+            speed_mps=plan.spec.speed_mps,
             duration_s=plan.duration_s,
             seed=plan.seed,
-            incline_deg=plan.incline_deg,
+            incline_deg=plan.spec.incline_deg,
             donning=plan.donning,
         )
         with self._lock:

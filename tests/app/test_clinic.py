@@ -23,8 +23,10 @@ from app.db import crud
 from app.db.engine import make_engine, make_session_factory
 from app.db.migrate import upgrade
 from app.settings import prepare_data_dir, secure_sqlite_file
-from controller.messages import TrialState
+from controller.messages import HeelStrikeSource, TrialState
 from controller.recording import Recorder, part_path, trial_metadata
+from controller.spec import TrialSpec
+from controller.tasks import Task
 
 
 @dataclass
@@ -100,10 +102,8 @@ def _trial(
     assist: bool = True,
 ) -> int:
     with factory() as db:
-        t = crud.create_trial(
-            db=db, session_id=session_id, task="LG", speed_mps=1.0, incline_deg=0.0,
-            adapt=True, replay=True, assist=assist,
-        )  # fmt: skip
+        spec = TrialSpec(Task.LG, 1.0, assist=assist, heel_strikes=HeelStrikeSource.FORCE_PLATE)
+        t = crud.create_trial(db=db, session_id=session_id, spec=spec)
         db.commit()
         trial_id = t.id
     if record:

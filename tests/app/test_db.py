@@ -13,6 +13,7 @@ import uuid
 from collections.abc import Iterator
 from datetime import UTC, timedelta
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -27,6 +28,10 @@ from app.db import crud
 from app.db.engine import make_engine, make_session_factory
 from app.db.migrate import current, head, upgrade
 from app.db.models import Base, Snapshot, Trial
+from controller.config import ClinicConfig
+from controller.messages import HeelStrikeSource
+from controller.spec import TrialSpec, TrialSpecError
+from controller.tasks import Task
 from tests.app.conftest import drop_database
 
 POSTGRES_URL = os.environ.get("HIPEXO_TEST_POSTGRES_URL")
@@ -88,10 +93,8 @@ def _visit(db: OrmSession, code: str = "S01") -> tuple[int, int]:
 
 
 def _trial(db: OrmSession, session_id: int, task: str = "LG") -> Trial:
-    return crud.create_trial(
-        db=db, session_id=session_id, task=task, speed_mps=1.0, incline_deg=0.0, adapt=True,
-        replay=True,
-    )  # fmt: skip
+    spec = TrialSpec(Task(task), 1.0, heel_strikes=HeelStrikeSource.FORCE_PLATE)
+    return crud.create_trial(db=db, session_id=session_id, spec=spec)
 
 
 # --------------------------------------------------------------------------- migrations
@@ -204,10 +207,8 @@ def test_session_life_cycle(db: OrmSession) -> None:
 def test_trial_life_cycle_and_state_rules(db: OrmSession) -> None:
     subject_id, s1 = _visit(db)
     t1 = _trial(db, s1, "LG")
-    t2 = crud.create_trial(
-        db=db, session_id=s1, task="RA", speed_mps=0.8, incline_deg=5.0, adapt=True,
-        replay=False, heel_strikes="kinematic",
-    )  # fmt: skip
+    spec = TrialSpec(Task.RA, 0.8, 5.0, replay=False, heel_strikes=HeelStrikeSource.KINEMATIC)
+    t2 = crud.create_trial(db=db, session_id=s1, spec=spec)
     db.commit()
     assert (t1.state, t1.heel_strikes, t1.ended_at) == ("running", "force-plate", None)
     assert (t2.task, t2.speed_mps, t2.incline_deg, t2.replay) == ("RA", 0.8, 5.0, False)
@@ -261,19 +262,25 @@ def test_trial_life_cycle_and_state_rules(db: OrmSession) -> None:
         ("heel_strikes", "guess"),
     ],
 )
-def test_invalid_trial_input_names_the_field(db: OrmSession, field: str, value: object) -> None:
-    _, session_id = _visit(db)
-    args: dict[str, object] = {
-        "task": "LG",
-        "speed_mps": 1.0,
-        "incline_deg": 0.0,
-        "adapt": True,
-        "replay": True,
-    }
+def test_invalid_trial_input_names_the_field(field: str, value: object) -> None:
+    """A trial is validated once, as a :class:`TrialSpec`, before anything is stored."""
+    args: dict[str, Any] = {"task": "LG", "speed_mps": 1.0, "incline_deg": 0.0}
     args[field] = value
-    with pytest.raises(crud.InvalidInput) as err:
-        crud.create_trial(db=db, session_id=session_id, **args)  # type: ignore[arg-type]
+    with pytest.raises(TrialSpecError) as err:
+        TrialSpec(**args).check(ClinicConfig())
     assert err.value.field == field
+    assert str(value) in str(err.value) or field in str(err.value)
+
+
+def test_a_trial_row_keeps_its_whole_spec(db: OrmSession) -> None:
+    _, session_id = _visit(db)
+    spec = TrialSpec(Task.RD, 0.6, 5.0, assist=False, heel_strikes=HeelStrikeSource.FOOTSWITCH)
+    trial = crud.create_trial(db=db, session_id=session_id, spec=spec)
+    db.commit()
+    db.expire_all()
+    stored = crud.get_trial(db=db, trial_id=trial.id)
+    assert stored.spec == spec.record()
+    assert TrialSpec(**{**stored.spec, "task": Task(stored.spec["task"])}) == spec
 
 
 # --------------------------------------------------------------------------- files

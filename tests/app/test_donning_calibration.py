@@ -21,9 +21,11 @@ from app.db.migrate import upgrade
 from app.settings import prepare_data_dir, secure_sqlite_file
 from controller.config import Config, load_config
 from controller.gait_events import FootswitchModel, fit_heel_strike_offset, task_key
-from controller.messages import TrialState
+from controller.messages import HeelStrikeSource, TrialState
 from controller.recording import Recorder, trial_metadata
 from controller.sim import gait
+from controller.spec import TrialSpec
+from controller.tasks import Task
 
 
 @dataclass
@@ -84,15 +86,25 @@ def test_a_trial_after_re_donning_needs_a_zero_first(
     service, sup, factory = clinic
     _, sid = _visit(factory)
     z = service.zero(sid)
-    first = service.start_trial(sid, "LG", 1.0, 0.0, True, True, "force-plate")
+    first = service.start_trial(
+        sid, TrialSpec(Task.LG, 1.0, 0.0, heel_strikes=HeelStrikeSource.FORCE_PLATE)
+    )
     _finish(factory, first)
     with pytest.raises(crud.Conflict, match="re-donned: zero again"):
-        service.start_trial(sid, "LG", 1.0, 0.0, True, True, "force-plate", redonned=True)
+        service.start_trial(
+            sid,
+            TrialSpec(Task.LG, 1.0, 0.0, heel_strikes=HeelStrikeSource.FORCE_PLATE),
+            redonned=True,
+        )
     z2 = service.zero(sid, redonned=True)
     assert z2["donning"] == z["donning"] + 1
     # The device read the new donning, and the trial after it runs on that donning.
     assert sup.readings[1] == sup.readings[0] + 1  # type: ignore[operator]
-    second = service.start_trial(sid, "LG", 1.0, 0.0, True, True, "force-plate", redonned=True)
+    second = service.start_trial(
+        sid,
+        TrialSpec(Task.LG, 1.0, 0.0, heel_strikes=HeelStrikeSource.FORCE_PLATE),
+        redonned=True,
+    )
     assert sup.starts[-1]["trial_id"] == second
     assert sup.starts[-1]["donning"] == sup.readings[1]
     assert sup.starts[-1]["zero_offsets_deg"] == (z2["left_deg"], z2["right_deg"])
@@ -135,7 +147,9 @@ def test_calibration_is_stored_with_the_subject_and_applied_on_the_next_visit(
 ) -> None:
     service, sup, factory = clinic
     subject_id, sid = _visit(factory)
-    walk = service.start_trial(sid, "LG", 0.6, 0.0, True, True, "footswitch")
+    walk = service.start_trial(
+        sid, TrialSpec(Task.LG, 0.6, 0.0, heel_strikes=HeelStrikeSource.FOOTSWITCH)
+    )
     expected = _footswitch_recording(service.store.path_for(walk), walk)
     _finish(factory, walk)
     with factory() as db:
@@ -146,7 +160,9 @@ def test_calibration_is_stored_with_the_subject_and_applied_on_the_next_visit(
         )
         db.commit()
     # A force-plate trial cannot calibrate.
-    fp = service.start_trial(sid, "LG", 0.6, 0.0, True, True, "force-plate")
+    fp = service.start_trial(
+        sid, TrialSpec(Task.LG, 0.6, 0.0, heel_strikes=HeelStrikeSource.FORCE_PLATE)
+    )
     _finish(factory, fp)
     with pytest.raises(crud.Conflict, match="needs a footswitch walk"):
         service.calibrate_heel_strikes(fp)
@@ -160,11 +176,13 @@ def test_calibration_is_stored_with_the_subject_and_applied_on_the_next_visit(
         db.commit()
     # The next visit: kinematic trials of that task get it, other tasks and sources not.
     _, sid2 = _visit(factory)
-    service.start_trial(sid2, "LG", 0.6, 0.0, True, True, "kinematic")
+    service.start_trial(sid2, TrialSpec(Task.LG, 0.6, 0.0, heel_strikes=HeelStrikeSource.KINEMATIC))
     assert sup.starts[-1]["heel_strike_calibration"] == pytest.approx(tuple(expected), abs=0.011)
-    service.start_trial(sid2, "LG", 1.0, 0.0, True, True, "kinematic")
+    service.start_trial(sid2, TrialSpec(Task.LG, 1.0, 0.0, heel_strikes=HeelStrikeSource.KINEMATIC))
     assert sup.starts[-1]["heel_strike_calibration"] is None
-    service.start_trial(sid2, "LG", 0.6, 0.0, True, True, "force-plate")
+    service.start_trial(
+        sid2, TrialSpec(Task.LG, 0.6, 0.0, heel_strikes=HeelStrikeSource.FORCE_PLATE)
+    )
     assert sup.starts[-1]["heel_strike_calibration"] is None
     with factory() as db:
         row = crud.latest_heel_strike_calibration(

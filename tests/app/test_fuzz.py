@@ -37,10 +37,13 @@ from app.server import create_app
 from app.settings import Settings
 from controller.adaptation import SNAPSHOT_VERSION, SideAdapter, SnapshotError
 from controller.config import AdaptationConfig, load_config
+from controller.messages import HeelStrikeSource
+from controller.spec import TrialSpec
+from controller.tasks import Task
 from tests.app.conftest import TOKEN
 
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
-TRIAL_KW: dict[str, Any] = {"incline_deg": 0.0, "adapt": False, "replay": False}
+SPEC = TrialSpec(Task.LG, 1.0, adapt=False, heel_strikes=HeelStrikeSource.FORCE_PLATE)
 SECRET = b"not a recording: outside the recordings folder\n"
 
 
@@ -73,7 +76,7 @@ def _seed(app: FastAPI) -> dict[str, int]:
     with state.sessions() as db:
         subject = crud.create_subject(db=db, code="FUZZ-1")
         sess = crud.create_session(db=db, subject_id=subject.id)
-        trial = crud.create_trial(db=db, session_id=sess.id, task="LG", speed_mps=1.0, **TRIAL_KW)
+        trial = crud.create_trial(db=db, session_id=sess.id, spec=SPEC)
         crud.finish_trial(db=db, trial_id=trial.id, state="completed", summary={"ok": True})
         rec = crud.add_recording(
             db=db,
@@ -279,9 +282,7 @@ def _trial_with_recording(app: FastAPI, session_id: int, path: str) -> int:
     """A finished trial whose recording row points at ``path`` (relative, as crud demands)."""
     state = app.state.hipexo
     with state.sessions() as db:
-        trial = crud.create_trial(
-            db=db, session_id=session_id, task="LG", speed_mps=1.0, **TRIAL_KW
-        )
+        trial = crud.create_trial(db=db, session_id=session_id, spec=SPEC)
         crud.finish_trial(db=db, trial_id=trial.id, state="completed")
         rec = crud.add_recording(db=db, trial_id=trial.id, path=path, size_bytes=1, sha256="0" * 64)
         db.commit()

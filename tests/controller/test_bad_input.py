@@ -34,7 +34,10 @@ from controller.hardware.ak80_9 import (
     fault_kind_for_error_code,
 )
 from controller.loop import ControlLoop, LoopSpec
+from controller.messages import HeelStrikeSource
 from controller.sim import gait
+from controller.spec import TrialSpec
+from controller.tasks import Task
 from controller.torque import TorqueProfiles
 
 MODELS = REPO_ROOT / "configs" / "models"
@@ -80,7 +83,10 @@ class Rig:
         profiles = TorqueProfiles.load(
             self.cfg.resolve(self.cfg.paths.torque_profiles_dir), self.cfg.control.torque_limit_nm
         )
-        spec = LoopSpec("LG", 0.8, len(walk) / RATE_HZ, adapt=False)
+        spec = LoopSpec(
+            TrialSpec(Task.LG, 0.8, adapt=False, heel_strikes=HeelStrikeSource.FORCE_PLATE),
+            len(walk) / RATE_HZ,
+        )
         self.loop = ControlLoop(
             self.cfg, spec, self.exo, models, profiles, clock=self.clock, sleep=self.clock.sleep
         )

@@ -211,8 +211,16 @@ def test_the_clinic_loop_fuses_only_when_configured_and_never_with_a_calibration
     cfg = load_config()
     assert cfg.heel_strikes.contralateral_fusion is False
     on = replace(cfg, heel_strikes=replace(cfg.heel_strikes, contralateral_fusion=True))
-    plan = TrialPlan(1, "LG", 1.0, 0.0, 10.0, heel_strikes=HeelStrikeSource.KINEMATIC)
+    from controller.spec import TrialSpec
+    from controller.tasks import Task
+
+    plan = TrialPlan(1, TrialSpec(Task.LG, 1.0, heel_strikes=HeelStrikeSource.KINEMATIC), 10.0)
     assert label_fusion(cfg, plan) is None
     assert label_fusion(on, plan) == fusion
     assert label_fusion(on, replace(plan, heel_strike_calibration=(0.05, 0.06))) is None
-    assert label_fusion(on, replace(plan, heel_strikes=HeelStrikeSource.FOOTSWITCH)) is None
+    assert (
+        label_fusion(
+            on, replace(plan, spec=replace(plan.spec, heel_strikes=HeelStrikeSource.FOOTSWITCH))
+        )
+        is None
+    )

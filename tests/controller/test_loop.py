@@ -15,9 +15,17 @@ from controller.adaptation_worker import serve_adaptation
 from controller.config import REPO_ROOT, load_config
 from controller.estimator.tcn import TCN
 from controller.loop import ControlLoop, LoopSpec, Reading
-from controller.messages import TELEMETRY_DTYPE, AdaptationJob, Shutdown, TelemetryBatch
+from controller.messages import (
+    TELEMETRY_DTYPE,
+    AdaptationJob,
+    HeelStrikeSource,
+    Shutdown,
+    TelemetryBatch,
+)
 from controller.safety import TorqueGuard
 from controller.sim import gait
+from controller.spec import TrialSpec
+from controller.tasks import Task
 from controller.torque import TorqueProfiles
 
 MODELS = REPO_ROOT / "configs" / "models"
@@ -79,7 +87,14 @@ def _loop(
         "label_contra_fusion",
     )
     spec_kw = {k: kw.pop(k) for k in keys if k in kw}
-    spec = LoopSpec("LG", 0.6, len(rec) / 100.0, task_label="LG slow", **spec_kw)  # type: ignore[arg-type]
+    trial = {k: spec_kw.pop(k) for k in ("adapt", "assist", "heel_strikes") if k in spec_kw}
+    trial["heel_strikes"] = HeelStrikeSource.parse(str(trial.get("heel_strikes", "force-plate")))
+    spec = LoopSpec(
+        TrialSpec(Task.LG, 0.6, **trial),  # type: ignore[arg-type]
+        len(rec) / 100.0,
+        task_label="LG slow",
+        **spec_kw,  # type: ignore[arg-type]
+    )
     return ControlLoop(cfg, spec, exo, models, profiles, clock=clock, sleep=clock.sleep, **kw)  # type: ignore[arg-type]
 
 

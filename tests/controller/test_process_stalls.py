@@ -25,10 +25,12 @@ import numpy as np
 import pytest
 
 from controller.config import load_config
-from controller.messages import TrialPlan, TrialStarted, TrialState
+from controller.messages import HeelStrikeSource, TrialPlan, TrialStarted, TrialState
 from controller.recording import read_recording
 from controller.runtime import HUNG_AFTER_S, Runtime
 from controller.sim.link import SimLink
+from controller.spec import TrialSpec
+from controller.tasks import Task
 
 pytestmark = pytest.mark.slow
 
@@ -56,9 +58,7 @@ def _start(runtime: Runtime, tmp_path: Path) -> TrialPlan:
     trial_id = next(_ids)
     plan = TrialPlan(
         trial_id=trial_id,
-        task="LG",
-        speed_mps=1.0,
-        incline_deg=0.0,
+        spec=TrialSpec(Task.LG, 1.0, heel_strikes=HeelStrikeSource.FORCE_PLATE),
         duration_s=60.0,
         out=str(tmp_path / f"trial-{trial_id}.mcap"),
         subject_seed=3,

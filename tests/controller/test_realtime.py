@@ -149,6 +149,9 @@ from controller import realtime
 from controller.config import load_config
 from controller.controller_process import load_estimators, run_guarded
 from controller.loop import ControlLoop, LoopSpec, Reading
+from controller.messages import HeelStrikeSource
+from controller.spec import TrialSpec
+from controller.tasks import Task
 from controller.torque import TorqueProfiles
 
 cfg = load_config()
@@ -177,7 +180,8 @@ exo = SpinningExo()
 profiles = TorqueProfiles.load(
     cfg.resolve(cfg.paths.torque_profiles_dir), cfg.control.torque_limit_nm
 )
-spec = LoopSpec("LG", 1.0, 5.0, adapt=False, task_label="LG 1.0")
+trial = TrialSpec(Task.LG, 1.0, adapt=False, heel_strikes=HeelStrikeSource.FORCE_PLATE)
+spec = LoopSpec(trial, 5.0, task_label="LG 1.0")
 loop = ControlLoop(cfg, spec, exo, load_estimators(cfg), profiles)
 summary = run_guarded(
     loop, threading.Event(), float(sys.argv[1]), estop_exo=exo.estop, after_stop=exo.exit

@@ -18,6 +18,8 @@ from controller.messages import HeelStrikeSource, TrialPlan, TrialStarted, Trial
 from controller.recording import read_metadata, read_recording
 from controller.runtime import EStopLatched, NotRunning, Runtime, RuntimeBusy, StartFailed
 from controller.sim.link import SimLink
+from controller.spec import TrialSpec
+from controller.tasks import Task
 
 pytestmark = pytest.mark.slow
 
@@ -93,11 +95,12 @@ _ids = iter(range(1, 10_000))
 
 def _plan(tmp_path: Path, **kw: Any) -> TrialPlan:
     trial_id = next(_ids)
+    trial_keys = ("adapt", "assist", "heel_strikes")
+    trial = {k: kw.pop(k) for k in trial_keys if k in kw}
+    trial.setdefault("heel_strikes", HeelStrikeSource.FORCE_PLATE)
     base: dict[str, Any] = {
         "trial_id": trial_id,
-        "task": "LG",
-        "speed_mps": 1.0,
-        "incline_deg": 0.0,
+        "spec": TrialSpec(Task.LG, 1.0, **trial),
         "duration_s": 60.0,
         "out": str(tmp_path / f"trial-{trial_id}.mcap"),
         "subject_seed": 3,

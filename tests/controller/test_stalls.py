@@ -18,8 +18,11 @@ import pytest
 from controller.config import Config, load_config
 from controller.estimator.tcn import TCN
 from controller.loop import ControlLoop, LoopSpec
+from controller.messages import HeelStrikeSource
 from controller.safety import TorqueGuard, torque_limit_nm
 from controller.sim import gait
+from controller.spec import TrialSpec
+from controller.tasks import Task
 from controller.torque import TorqueProfiles
 from tests.controller.test_loop import MODELS, FakeClock, ScriptedExo
 
@@ -68,7 +71,9 @@ def _run(
     if shutdown.is_set():  # a Stop that arrives during the stall
         shutdown.clear()
         exo.on_stall = shutdown
-    spec = LoopSpec("LG", 1.0, len(rec) / 100.0)
+    spec = LoopSpec(
+        TrialSpec(Task.LG, 1.0, heel_strikes=HeelStrikeSource.FORCE_PLATE), len(rec) / 100.0
+    )
     loop = ControlLoop(cfg, spec, exo, models, profiles, clock=clock, sleep=clock.sleep)
     return loop, exo, loop.run(shutdown)
 

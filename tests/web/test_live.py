@@ -21,11 +21,11 @@ from controller.messages import (
     TelemetryBatch,
     UpdateReport,
 )
+from controller.spec import TrialSpec, TrialSpecError
 from web.dashboard import live
 from web.dashboard.actions import (
     Actions,
     Refused,
-    TrialRequest,
     check_trial,
     limits_text,
     readable,
@@ -209,8 +209,8 @@ def test_unexpected_errors_never_show_their_text() -> None:
     assert text.startswith("Something went wrong while starting a trial")
 
 
-def _req(task: str = "LG", speed: float = 1.0, incline: float = 0.0) -> TrialRequest:
-    return TrialRequest(task, speed, incline, adapt=True, replay=True, assist=True)
+def _req(task: str = "LG", speed: float = 1.0, incline: float = 0.0) -> TrialSpec:
+    return TrialSpec(task, speed, incline)  # type: ignore[arg-type]
 
 
 def test_trial_limits_come_from_the_clinic_config() -> None:
@@ -225,8 +225,8 @@ def test_trial_limits_come_from_the_clinic_config() -> None:
         check_trial(limits, _req("RA", 0.8, 0.0))
     with pytest.raises(Refused, match=r"Incline 12 deg is outside .*at most 10 deg"):
         check_trial(limits, _req("RA", 0.8, 12.0))
-    with pytest.raises(Refused, match="Task must be one of LG, RA, RD"):
-        check_trial(limits, _req("XX"))
+    with pytest.raises(TrialSpecError, match="Task must be one of LG, RA, RD"):
+        _req("XX")
     with pytest.raises(Refused, match=r"Incline 4 deg is outside .*0 deg on level ground"):
         check_trial(limits, _req("LG", 1.0, 4.0))
     ok = check_trial(limits, _req("LG", 1.2, 0.0))

@@ -9,10 +9,8 @@ server log, never onto the page.
 from __future__ import annotations
 
 import logging
-import math
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol, TypeVar
 
@@ -21,6 +19,7 @@ from app.clinic.visits import ExportFile, Progress, Review, VisitRow
 from app.db import crud
 from controller.config import ClinicConfig
 from controller.messages import BinInfo
+from controller.spec import TrialSpec, TrialSpecError
 from controller.tasks import TASK_TABLE, parse_task
 
 log = logging.getLogger(__name__)
@@ -39,18 +38,7 @@ class ClinicService(Protocol):
     def progress(self, subject_id: int) -> Progress: ...
     def review(self, trial_id: int) -> Review: ...
     def recording_file(self, trial_id: int) -> Path: ...
-    def start_trial(
-        self,
-        session_id: int,
-        task: str,
-        speed_mps: float,
-        incline_deg: float,
-        adapt: bool,
-        replay: bool,
-        heel_strikes: str | None,
-        assist: bool = True,
-        redonned: bool = False,
-    ) -> int: ...
+    def start_trial(self, session_id: int, spec: TrialSpec, redonned: bool = False) -> int: ...
     def stop_trial(self, trial_id: int) -> None: ...
     def estop(self) -> int | None: ...
     def clear_estop(self) -> None: ...
@@ -110,16 +98,6 @@ def attempt(doing: str, action: Callable[[], T]) -> T:
         raise Refused(readable(exc, doing)) from exc
 
 
-@dataclass(frozen=True)
-class TrialRequest:
-    task: str
-    speed_mps: float
-    incline_deg: float
-    adapt: bool
-    replay: bool
-    assist: bool
-
-
 def limits_text(limits: ClinicConfig, task_name: str) -> str:
     """The clinic's limits for a task, as the page shows them beside the inputs."""
     task = parse_task(task_name)
@@ -132,46 +110,13 @@ def limits_text(limits: ClinicConfig, task_name: str) -> str:
     return f"Clinic limits for {TASK_TABLE[task].title}: speed {lo:g}–{hi:g} m/s, {incline}."
 
 
-def check_trial(limits: ClinicConfig, req: TrialRequest) -> TrialRequest:
-    """The trial as the clinic will run it, or Refused naming the value and its limit.
-
-    Never clamps: a value outside the clinic's limits is refused, so what runs is what the
-    clinician typed."""
+def check_trial(limits: ClinicConfig, spec: TrialSpec) -> TrialSpec:
+    """The trial as the clinic will run it (:meth:`TrialSpec.check`), or Refused with the
+    sentence naming the value and its limit."""
     try:
-        task = parse_task(req.task)
-    except ValueError as exc:
-        raise Refused(_sentence(str(exc))) from None
-    lo, hi = limits.speed_limits(task.value)
-    if not (math.isfinite(req.speed_mps) and lo <= req.speed_mps <= hi):
-        raise Refused(
-            f"Speed {req.speed_mps:g} m/s is outside the clinic's limit for "
-            f"{TASK_TABLE[task].title} ({lo:g}–{hi:g} m/s); nothing was started: set a speed "
-            "in that range."
-        )
-    incline = req.incline_deg
-    if TASK_TABLE[task].ramp:
-        if not (math.isfinite(incline) and 0 < incline <= limits.incline_limit_deg):
-            raise Refused(
-                f"Incline {incline:g} deg is outside the clinic's limit for "
-                f"{TASK_TABLE[task].title} (above 0, at most {limits.incline_limit_deg:g} "
-                "deg); nothing was started: set the incline."
-            )
-    elif incline != 0.0:
-        raise Refused(
-            f"Incline {incline:g} deg is outside the clinic's limit for "
-            f"{TASK_TABLE[task].title} (0 deg on level ground); nothing was started: set it "
-            "to 0 or choose a ramp task."
-        )
-    else:
-        incline = 0.0
-    return TrialRequest(
-        task=task.value,
-        speed_mps=req.speed_mps,
-        incline_deg=incline,
-        adapt=req.adapt,
-        replay=req.replay and req.adapt,
-        assist=req.assist,
-    )
+        return spec.check(limits)
+    except TrialSpecError as exc:
+        raise Refused(exc.sentence) from None
 
 
 class Actions:
@@ -189,27 +134,13 @@ class Actions:
 
         return attempt("starting the session", run)
 
-    def start_trial(self, session_id: int | None, req: TrialRequest, redonned: bool = False) -> int:
+    def start_trial(self, session_id: int | None, spec: TrialSpec, redonned: bool = False) -> int:
         if session_id is None:
             raise Refused("Start a session first: enter the subject code and press Start session.")
-        ok = check_trial(self.limits, req)
-        # ``assist`` is passed only for a transparent trial: a runtime without transparent
-        # trials then refuses that one trial, and assisted trials run on either.
-        extra: dict[str, bool] = {} if ok.assist else {"assist": False}
-        if redonned:
-            extra["redonned"] = True
+        ok = check_trial(self.limits, spec)
         return attempt(
             "starting the trial",
-            lambda: self.clinic.start_trial(
-                session_id,
-                ok.task,
-                ok.speed_mps,
-                ok.incline_deg,
-                ok.adapt,
-                ok.replay,
-                None,  # the configured heel-strike source
-                **extra,
-            ),
+            lambda: self.clinic.start_trial(session_id, ok, redonned=redonned),
         )
 
     def stop_trial(self) -> int:

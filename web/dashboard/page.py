@@ -44,7 +44,8 @@ from numpy.typing import NDArray
 from app.clinic.visits import BringUp, Progress, Review, TrialRow, VisitRow
 from app.settings import Settings
 from controller.messages import SIDES, TelemetryBatch, TrialState
-from controller.tasks import TASK_NAMES, TASK_TABLE
+from controller.spec import TrialSpec, TrialSpecError
+from controller.tasks import TASK_NAMES, TASK_TABLE, parse_task
 from controller.torque import TorqueProfiles
 from web.dashboard import gate, live
 from web.dashboard.actions import (
@@ -52,7 +53,6 @@ from web.dashboard.actions import (
     ClinicService,
     Refused,
     SupervisorView,
-    TrialRequest,
     limits_text,
 )
 from web.dashboard.scene import ManifoldScene, scene_points
@@ -804,14 +804,19 @@ class Dashboard:
         return next((v for v in self.visits if v.id == sess["id"]), None)
 
     def _start(self) -> None:
-        req = TrialRequest(
-            task=str(self.task_dropdown.value),
-            speed_mps=float(self.speed_number.value),
-            incline_deg=float(self.incline_number.value),
-            adapt=bool(self.adapt_checkbox.value),
-            replay=bool(self.replay_checkbox.value),
-            assist=bool(self.assist_checkbox.value),
-        )
+        try:
+            req = TrialSpec(
+                task=parse_task(str(self.task_dropdown.value)),
+                speed_mps=float(self.speed_number.value),
+                incline_deg=float(self.incline_number.value),
+                adapt=bool(self.adapt_checkbox.value),
+                replay=bool(self.replay_checkbox.value),
+                assist=bool(self.assist_checkbox.value),
+            )
+        except TrialSpecError as exc:
+            raise Refused(exc.sentence) from None
+        except ValueError as exc:  # a task the dropdown does not offer
+            raise Refused(f"{str(exc)[:1].upper()}{str(exc)[1:]}.") from None
         visit = self._visit_row()
         zeroed = bool(visit and visit.bringup.zeroed) or bool((self.session or {}).get("zeroed"))
         sess_id = (self.session or {}).get("id")

@@ -55,6 +55,7 @@ def trial_public(db: Session, t: Trial) -> TrialPublic:
         recording_id=rec.id if rec is not None else None,
         summary=t.summary,
         fault=t.fault,
+        spec=t.spec,
     )
 
 
@@ -106,17 +107,7 @@ def make_router(clinic: ClinicConfig) -> APIRouter:
         """Start a trial; answers once its 100 Hz loop ticks. 409: a trial is starting,
         running or stopping, the visit is closed, or the E-STOP is latched. 503: the
         device or runtime could not start it (the reason names what)."""
-        trial_id = state.clinic.start_trial(
-            session_id,
-            body.task,
-            body.speed_mps,
-            body.incline_deg,
-            body.adapt,
-            body.replay,
-            body.heel_strikes,
-            assist=body.assist,
-            redonned=body.redonned,
-        )
+        trial_id = state.clinic.start_trial(session_id, body.spec(), redonned=body.redonned)
         return trial_public(db, crud.get_trial(db=db, trial_id=trial_id))
 
     @router.get(
