@@ -16,12 +16,18 @@ the page, its CLI flag and a migration for its column.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 from controller.config import ClinicConfig
 from controller.messages import HeelStrikeSource
 from controller.tasks import TASK_TABLE, Task, parse_task
+
+
+def option(default: Any, doc: str, **schema: Any) -> Any:
+    """A trial option: its default, its description, and any JSON-schema limits of the
+    API body (``max_length=...``)."""
+    return field(default=default, metadata={"doc": doc, "schema": schema})
 
 
 class TrialSpecError(ValueError):
@@ -41,13 +47,20 @@ class TrialSpec:
     task: Task
     speed_mps: float
     incline_deg: float = 0.0
-    #: False: a transparent trial (estimate and adapt, commanded torque 0).
-    assist: bool = True
-    adapt: bool = True
-    #: Manifold-aware replay with each update; False: the update sees the last cycles only.
-    replay: bool = True
-    #: Where heel strikes come from; None: the configured ``[heel_strikes] source``.
-    heel_strikes: HeelStrikeSource | None = None
+    # The options: each one's ``doc`` is its description in the API's schema (the API's
+    # body models are made from these fields, :func:`app.api.schemas.trial_create_models`).
+    assist: bool = option(
+        True, "false: a transparent trial (estimate and adapt, commanded torque 0)"
+    )
+    adapt: bool = option(True, "update the estimator's final layer every third heel strike")
+    replay: bool = option(
+        True, "replay the worst-tracked bins of the gait manifold with each update"
+    )
+    heel_strikes: HeelStrikeSource | None = option(
+        None,
+        "where heel strikes come from for this trial; left out: the configured "
+        "[heel_strikes] source",
+    )
 
     def __post_init__(self) -> None:
         # Accept the text forms a form or a command line gives (``"LG"``, ``"force_plate"``).

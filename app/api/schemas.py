@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
+import enum
+import typing
 from datetime import datetime
 from typing import Annotated, Any, Literal, Union
 
@@ -55,26 +58,7 @@ class SessionPublic(BaseModel):
     )
 
 
-class TrialBody(Strict):
-    """What every per-task trial body has; :meth:`spec` is the trial it asks for."""
-
-    adapt: bool = True
-    replay: bool = True
-    assist: bool = Field(
-        default=True,
-        description="false: a transparent trial (estimate and adapt, commanded torque 0)",
-    )
-    heel_strikes: Literal["force-plate", "footswitch", "kinematic"] | None = Field(
-        default=None,
-        description="where heel strikes come from for this trial; left out: the configured "
-        "[heel_strikes] source",
-    )
-    redonned: bool = Field(
-        default=False,
-        description="the cuff was re-donned since the last trial: refused (409) unless "
-        "the visit was zeroed after its last trial",
-    )
-
+class _TrialBodyBase(Strict):
     def spec(self) -> TrialSpec:
         """The trial this body asks for (every field but ``redonned``, which is about the
         visit, not the trial)."""
@@ -82,13 +66,56 @@ class TrialBody(Strict):
         return TrialSpec(**values)
 
 
-def trial_create_models(clinic: ClinicConfig) -> tuple[type[TrialBody], ...]:
+def _json_type(tp: Any) -> Any:
+    """A spec field's type as a JSON body states it: an enum by its values."""
+    args = typing.get_args(tp)
+    if args and type(None) in args:
+        inner = [a for a in args if a is not type(None)]
+        return _json_type(inner[0]) | None
+    if isinstance(tp, type) and issubclass(tp, enum.Enum):
+        return Literal.__getitem__(tuple(m.value for m in tp))
+    return tp
+
+
+def _option_fields() -> dict[str, Any]:
+    """The trial's options, from :class:`TrialSpec` (its fields with a ``doc``)."""
+    hints = typing.get_type_hints(TrialSpec)
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(TrialSpec):
+        if "doc" not in f.metadata:
+            continue
+        limits = f.metadata.get("schema", {})
+        out[f.name] = (
+            _json_type(hints[f.name]),
+            Field(default=f.default, description=f.metadata["doc"], **limits),
+        )
+    return out
+
+
+#: What every per-task trial body has: the spec's options and ``redonned``.
+TrialBody: Any = create_model(
+    "TrialBody",
+    __base__=_TrialBodyBase,
+    __doc__="What every per-task trial body has; ``spec()`` is the trial it asks for.",
+    **_option_fields(),
+    redonned=(
+        bool,
+        Field(
+            default=False,
+            description="the cuff was re-donned since the last trial: refused (409) unless "
+            "the visit was zeroed after its last trial",
+        ),
+    ),
+)
+
+
+def trial_create_models(clinic: ClinicConfig) -> tuple[type[BaseModel], ...]:
     """One trial body per task, its speed and incline limits those of ``[clinic]``.
 
     In the OpenAPI schema they are a ``oneOf`` discriminated by ``task``, so a schema-valid
     body is always within the clinical limits (no 422 for a body the schema allows).
     """
-    models: list[type[TrialBody]] = []
+    models: list[type[BaseModel]] = []
     for task, info in TASK_TABLE.items():
         lo, hi = clinic.speed_limits(task.value)
         speed = (float, Field(ge=lo, le=hi, description=f"treadmill speed, {lo}-{hi} m/s"))
