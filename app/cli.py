@@ -259,6 +259,7 @@ def _cmd_trial(args: argparse.Namespace) -> int:
             # Left out: the configured [heel_strikes] source.
             heel_strikes=args.heel_strikes,
             assist=not args.transparent,
+            note=args.note,
         )
     except TrialSpecError as exc:
         raise UsageError(f"--{exc.field.replace('_', '-')}: {exc.sentence}") from None
@@ -655,6 +656,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="estimate and adapt, command no torque (check the estimate before assisting)",
     )
+    p.add_argument("--note", default="", help="a free-text note kept in the recording")
     p.add_argument("--out", required=True, metavar="FILE.mcap")
     p.add_argument("--config", default=None, metavar="FILE.toml")
     p.set_defaults(handler=_cmd_trial)

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, field, replace
-from typing import Any
+from typing import Any, Final
 
 from controller.config import ClinicConfig
 from controller.messages import HeelStrikeSource
@@ -28,6 +28,10 @@ def option(default: Any, doc: str, **schema: Any) -> Any:
     """A trial option: its default, its description, and any JSON-schema limits of the
     API body (``max_length=...``)."""
     return field(default=default, metadata={"doc": doc, "schema": schema})
+
+
+#: The longest clinician's note a trial keeps (characters).
+NOTE_MAX_CHARS: Final = 500
 
 
 class TrialSpecError(ValueError):
@@ -61,6 +65,11 @@ class TrialSpec:
         "where heel strikes come from for this trial; left out: the configured "
         "[heel_strikes] source",
     )
+    note: str = option(
+        "",
+        "the clinician's free-text note on this trial (kept with it, exported, recorded)",
+        max_length=NOTE_MAX_CHARS,
+    )
 
     def __post_init__(self) -> None:
         # Accept the text forms a form or a command line gives (``"LG"``, ``"force_plate"``).
@@ -81,6 +90,9 @@ class TrialSpec:
             if not isinstance(getattr(self, name), bool):
                 value = getattr(self, name)
                 raise TrialSpecError(name, f"{name} must be true or false, got {value!r}.")
+        if not isinstance(self.note, str):
+            raise TrialSpecError("note", f"note must be text, got {self.note!r}.")
+        object.__setattr__(self, "note", self.note.strip())
         if not self.adapt:
             object.__setattr__(self, "replay", False)  # nothing is replayed without updates
 
@@ -116,6 +128,12 @@ class TrialSpec:
                 "incline_deg",
                 f"Incline {incline:g} deg is outside the clinic's limit for {self.title} (0 deg "
                 "on level ground); nothing was started: set it to 0 or choose a ramp task.",
+            )
+        if len(self.note) > NOTE_MAX_CHARS:
+            raise TrialSpecError(
+                "note",
+                f"The note has {len(self.note)} characters; a trial keeps at most "
+                f"{NOTE_MAX_CHARS}: shorten it.",
             )
         return self
 

@@ -4,6 +4,8 @@ what the service hands it (no processes)."""
 
 from __future__ import annotations
 
+import json
+import zipfile
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -189,3 +191,28 @@ def test_calibration_is_stored_with_the_subject_and_applied_on_the_next_visit(
             db=db, subject_id=subject_id, task=task_key("LG", 0.6, 0.0)
         )
         assert row is not None and row.session_id == sid
+
+
+def test_a_trials_note_is_kept_exported_and_checked(
+    clinic: tuple[Clinic, FakeSupervisor, sessionmaker[Session]],
+) -> None:
+    """A trial option travels whole: the note a clinician typed is in the trial's row and
+    the visit's export; an over-long one is refused before anything is stored."""
+    service, _sup, factory = clinic
+    _, sid = _visit(factory)
+    note = "  left cuff loose at 2 min; patient tired  "
+    spec = TrialSpec(Task.LG, 1.0, heel_strikes=HeelStrikeSource.FORCE_PLATE, note=note)
+    trial_id = service.start_trial(sid, spec)
+    _finish(factory, trial_id)
+    with factory() as db:
+        stored = crud.get_trial(db=db, trial_id=trial_id).spec
+    assert stored is not None and stored["note"] == note.strip()
+    export = service.export_session(sid)
+    with zipfile.ZipFile(export.path) as zf:
+        listing = json.loads(zf.read("session.json"))["trials"]
+    assert [t["spec"]["note"] for t in listing] == [note.strip()]
+    with pytest.raises(crud.InvalidInput, match="at most 500") as err:
+        service.start_trial(sid, TrialSpec(Task.LG, 1.0, note="x" * 501))
+    assert err.value.field == "note"
+    with factory() as db:
+        assert [t.id for t in crud.trials_for_session(db=db, session_id=sid)] == [trial_id]

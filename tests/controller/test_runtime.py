@@ -3,6 +3,7 @@ moment (idle, starting, running, stopping), starts that fail, all from threads."
 
 from __future__ import annotations
 
+import json
 import threading
 import time
 from collections.abc import Iterator
@@ -95,7 +96,7 @@ _ids = iter(range(1, 10_000))
 
 def _plan(tmp_path: Path, **kw: Any) -> TrialPlan:
     trial_id = next(_ids)
-    trial_keys = ("adapt", "assist", "heel_strikes")
+    trial_keys = ("adapt", "assist", "heel_strikes", "note")
     trial = {k: kw.pop(k) for k in trial_keys if k in kw}
     trial.setdefault("heel_strikes", HeelStrikeSource.FORCE_PLATE)
     base: dict[str, Any] = {
@@ -246,6 +247,7 @@ def test_transparent_trial_records_zero_torque_and_its_zero(
         assist=False,
         zero_offsets_deg=(4.0, -2.5),
         heel_strikes=HeelStrikeSource.KINEMATIC,
+        note="transparent first: check the estimate",
     )
     _start(runtime, plan)
     ended = runtime.wait(8.0)
@@ -258,6 +260,8 @@ def test_transparent_trial_records_zero_torque_and_its_zero(
     meta = read_metadata(result.recording)
     assert meta["assist"] == "false" and meta["zero_offsets_deg"] == "[4.0, -2.5]"
     assert meta["heel_strikes"] == "kinematic"
+    # The whole spec is in the recording, the clinician's note with it.
+    assert json.loads(meta["config"])["trial"]["note"] == "transparent first: check the estimate"
     assert result.summary["adaptation"]["updates"] >= 1  # estimation and adaptation ran
     # The first kinematic update once imported scipy.signal mid-trial: a 1.2 s stall.
     assert result.summary["loop"]["imported_during_trial"] == []

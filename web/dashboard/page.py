@@ -446,6 +446,9 @@ class Dashboard:
                 True,
                 hint="Off: a transparent trial — the estimate runs and records, torque stays 0.",
             )
+            self.note_text = gui.add_text(
+                "Note", "", hint="Your note on this trial: kept with it, exported, recorded."
+            )
             self.task_dropdown.on_update(lambda _e: self._on_task_change())
             self.adapt_checkbox.on_update(lambda _e: self._sync_controls())
             self.start_button = gui.add_button(
@@ -812,6 +815,7 @@ class Dashboard:
                 adapt=bool(self.adapt_checkbox.value),
                 replay=bool(self.replay_checkbox.value),
                 assist=bool(self.assist_checkbox.value),
+                note=str(self.note_text.value),
             )
         except TrialSpecError as exc:
             raise Refused(exc.sentence) from None
@@ -841,6 +845,8 @@ class Dashboard:
             )
             redonned: Any = self.redonned_checkbox  # (viser types ``value`` read-only)
             redonned.value = False
+            note: Any = self.note_text  # a note is one trial's
+            note.value = ""
         except Refused:
             self.trial_state = "not started"
             raise
