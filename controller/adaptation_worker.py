@@ -44,6 +44,7 @@ from controller.messages import (
     SnapshotRequest,
     parse_bin_key,
 )
+from controller.workers import parent_alive
 
 SIDES = ("left", "right")
 
@@ -147,7 +148,7 @@ def serve_adaptation(
     service = AdaptationService(cfg)
     replies.put(Ready("adaptation", os.getpid(), (time.monotonic() - t0) * 1e3))
     while True:
-        if os.getppid() != parent_pid:
+        if not parent_alive(parent_pid):
             return  # the runtime is gone: nothing to adapt for
         while True:
             try:

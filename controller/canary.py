@@ -42,7 +42,6 @@ import multiprocessing
 import os
 import queue
 import signal
-import threading
 import time
 from collections import deque
 from collections.abc import Callable, Iterable, Sequence
@@ -53,6 +52,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from controller.stats import StreamingHistogram
+from controller.workers import WorkerProcess, watch_parent
 
 FloatArray = NDArray[np.float64]
 Clock = Callable[[], float]
@@ -392,13 +392,8 @@ def _canary_main(
 
         scheduling = apply_scheduling(rt[0], rt[1], cpu=None).as_dict()
 
-    def watch() -> None:
-        while not stop.wait(0.2):
-            if os.getppid() != parent_pid:
-                stop.set()
-
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # its owner stops it
-    threading.Thread(target=watch, name="canary-parent", daemon=True).start()
+    watch_parent(parent_pid, stop, 0.2, name="canary-parent")
     run_canary(stop, out, period_s, spin_s, ready=ready, scheduling=scheduling)
 
 
@@ -426,13 +421,14 @@ class CanaryProcess:
         self._stop = self._ctx.Event()
         self._ready = self._ctx.Event()
         self._queue = self._ctx.Queue(maxsize=queue_batches)
-        self._proc: Any | None = None
+        self._proc: WorkerProcess | None = None
 
     def start(self, wait_s: float = 60.0) -> CanaryProcess:
         """Start the process and wait (up to ``wait_s``) until it ticks."""
-        self._proc = self._ctx.Process(
-            target=_canary_main,
-            args=(
+        self._proc = WorkerProcess(
+            self._ctx,
+            _canary_main,
+            (
                 self._stop,
                 self._queue,
                 self.period_s,
@@ -441,10 +437,8 @@ class CanaryProcess:
                 os.getpid(),
                 self.rt,
             ),
-            name="hipexo-canary",
-            daemon=True,
-        )
-        self._proc.start()
+            "hipexo-canary",
+        ).start()
         if wait_s > 0 and not self._ready.wait(wait_s):
             self.stop(timeout_s=1.0)
             raise RuntimeError(f"the canary process did not start within {wait_s} s")
@@ -452,7 +446,7 @@ class CanaryProcess:
 
     @property
     def pid(self) -> int | None:
-        return None if self._proc is None else int(self._proc.pid)
+        return None if self._proc is None else self._proc.pid
 
     def poll(self) -> int:
         return self.monitor.drain(self._queue)
@@ -486,10 +480,7 @@ class CanaryProcess:
                     break
         self.poll()
         if self._proc is not None:
-            self._proc.join(timeout=max(0.1, deadline - time.monotonic()))
-            if self._proc.is_alive():
-                self._proc.terminate()
-                self._proc.join(timeout=1.0)
+            self._proc.stop(None, max(0.1, deadline - time.monotonic()), grace_s=1.0)
         return self.monitor
 
     def __enter__(self) -> CanaryProcess:

@@ -58,6 +58,7 @@ from controller.messages import (
 from controller.recording import Recorder, RecordingError, RecordingStats, trial_metadata
 from controller.safety import torque_limit_nm
 from controller.torque import TorqueProfiles
+from controller.workers import parent_alive
 
 log = logging.getLogger(__name__)
 SIDES = ("left", "right")
@@ -146,7 +147,7 @@ def serve_controller(
     # while the patient walks (controller.hardware.continuity).
     keeper = BusKeeper(cfg)
     while True:
-        if os.getppid() != parent_pid:
+        if not parent_alive(parent_pid):
             keeper.close()
             return
         try:

@@ -25,7 +25,6 @@ runs in a thread in tests and as the controller process in production.
 from __future__ import annotations
 
 import math
-import os
 import queue
 import sys
 import time
@@ -54,6 +53,7 @@ from controller.messages import (
 from controller.safety import InputGuard, InputLimits, InputStatus, TorqueGuard
 from controller.stats import LabelPhaseError, LoopStats
 from controller.torque import TorqueProfiles
+from controller.workers import parent_alive
 
 FloatArray = NDArray[np.float64]
 SIDES = ("left", "right")
@@ -675,7 +675,11 @@ class ControlLoop:
                 start = self.waiter.wait_until(deadline)
                 if self._estopped():
                     break
-                if self.parent_pid is not None and k % 50 == 0 and os.getppid() != self.parent_pid:
+                if (
+                    self.parent_pid is not None
+                    and k % 50 == 0
+                    and not parent_alive(self.parent_pid)
+                ):
                     self._log("error", "supervisor gone: stopping safely")
                     break
                 if self.tick_clock is not None:

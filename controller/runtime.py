@@ -33,7 +33,7 @@ latest snapshot; the loop keeps its weights and deadlines meanwhile.
 **Heartbeat.** The controller process beats every 50 ms and its loop stamps every tick
 (shared doubles, no lock). A controller silent for :data:`SILENT_AFTER_S` is known (status
 ``answering: false``); silent past ``[control] stall_fault_s`` it is hung: SIGTERM, then
-SIGKILL after :data:`KILL_GRACE_S`, the trial ends ``faulted`` (``controller_hung``) with
+SIGKILL after ``workers.KILL_GRACE_S``, the trial ends ``faulted`` (``controller_hung``) with
 its recording recovered, and a fresh controller is started. The flags the runtime shares
 with its controllers (stop, E-STOP) take no lock either, so a process stopped or killed in
 the middle of reading one can never block a Stop or an E-STOP. Stop answers within
@@ -89,6 +89,7 @@ from controller.messages import (
     WorkerError,
 )
 from controller.realtime import observed_scheduling
+from controller.workers import Heartbeat, NotReady, WorkerProcess
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
@@ -104,8 +105,6 @@ SILENT_AFTER_S = 0.2
 #: shown, after SILENT_AFTER_S). Host stalls of a few hundred ms happen on a loaded
 #: computer; the loop's own stall check already faults the trial and zeroes the torque.
 HUNG_AFTER_S = 2.0
-#: Between SIGTERM and SIGKILL of a hung controller.
-KILL_GRACE_S = 0.5
 #: How often the supervising thread looks at the processes.
 SUPERVISE_PERIOD_S = 0.05
 #: At most one watchdog-trip banner per trial this often (a loaded host trips often).
@@ -185,7 +184,7 @@ class _Proc:
     process: Any = None
     restarts: int = 0
     #: The controller's heartbeat and latest tick (time.monotonic(), shared doubles).
-    beat: Any = None
+    beat: Heartbeat | None = None
     tick: Any = None
     silent_since: float | None = None
 
@@ -197,7 +196,7 @@ class _Proc:
             "restarts": self.restarts,
         }
         if self.beat is not None:
-            silent_ms = max(0.0, (time.monotonic() - self.beat.value) * 1e3)
+            silent_ms = max(0.0, self.beat.silent_s() * 1e3)
             out["answering"] = out["alive"] and silent_ms < SILENT_AFTER_S * 1e3
             out["silent_ms"] = round(silent_ms, 1)
         return out
@@ -283,19 +282,6 @@ def _recover_recording(out: Path) -> None:
     report = recover(part)
     part.unlink(missing_ok=True)
     log.warning("recovered %s: %s", out, report.describe())
-
-
-def _end_process(proc: Any, grace_s: float = KILL_GRACE_S) -> None:
-    """SIGTERM, then SIGKILL after ``grace_s`` (a stopped process only dies of SIGKILL)."""
-    if proc.pid is None or not proc.is_alive():
-        return
-    with contextlib.suppress(ProcessLookupError):
-        os.kill(proc.pid, signal.SIGTERM)
-    proc.join(grace_s)
-    if proc.is_alive():
-        with contextlib.suppress(ProcessLookupError):
-            os.kill(proc.pid, signal.SIGKILL)
-        proc.join(2.0)
 
 
 def _drain(q: Any) -> None:
@@ -412,8 +398,7 @@ class Runtime:
         for info in (self.controller, self.adaptation):
             p = info.process
             if p is not None:
-                p.join(5.0)
-                _end_process(p)
+                p.stop(None, 5.0)
         for t in self._threads:
             t.join(2.0)
         if self._canary is not None:
@@ -432,12 +417,13 @@ class Runtime:
         commands, events, telemetry = ctx.Queue(maxsize=8), ctx.Queue(), ctx.Queue(maxsize=200)
         if self.controller.process is not None:  # a replacement: fresh adaptation queues too
             self._jobs, self._results = ctx.Queue(maxsize=8), ctx.Queue(maxsize=64)
-        beat = ctx.RawValue("d", 0.0)
+        beat = Heartbeat(ctx)
         tick = ctx.RawValue("d", 0.0)
         t0 = time.monotonic()
-        proc = ctx.Process(  # type: ignore[attr-defined]
-            target=_controller_main,
-            args=(
+        proc = WorkerProcess(
+            ctx,
+            _controller_main,
+            (
                 self.cfg,
                 commands,
                 events,
@@ -447,13 +433,11 @@ class Runtime:
                 self._stop,
                 self._estop,
                 os.getpid(),
-                beat,
+                beat.value,
                 tick,
             ),
-            name="hipexo-controller",
-            daemon=True,
-        )
-        proc.start()
+            "hipexo-controller",
+        ).start()
         self._wait_ready(events, proc, "controller")
         self.load_ms["controller"] = round((time.monotonic() - t0) * 1e3, 1)
         self._commands, self._events, self._telemetry_q = commands, events, telemetry
@@ -467,13 +451,12 @@ class Runtime:
         control, jobs = ctx.Queue(maxsize=8), ctx.Queue(maxsize=8)
         results, replies = ctx.Queue(maxsize=64), ctx.Queue(maxsize=8)
         t0 = time.monotonic()
-        proc = ctx.Process(  # type: ignore[attr-defined]
-            target=_adaptation_main,
-            args=(self.cfg, control, jobs, results, replies, os.getpid()),
-            name="hipexo-adaptation",
-            daemon=True,
-        )
-        proc.start()
+        proc = WorkerProcess(
+            ctx,
+            _adaptation_main,
+            (self.cfg, control, jobs, results, replies, os.getpid()),
+            "hipexo-adaptation",
+        ).start()
         self._wait_ready(replies, proc, "adaptation")
         self.load_ms["adaptation"] = round((time.monotonic() - t0) * 1e3, 1)
         if snapshots is not None:
@@ -487,25 +470,30 @@ class Runtime:
         """Whether :meth:`close` has been called (an open in progress then gives up)."""
         return self._closing.is_set()
 
-    def _wait_ready(self, q: Any, proc: Any, name: str) -> None:
-        deadline = time.monotonic() + READY_TIMEOUT_S
-        while time.monotonic() < deadline:
-            if self._closing.is_set():
-                _end_process(proc)
-                raise StartFailed(f"the runtime closed while the {name} process was loading")
-            try:
-                msg = q.get(timeout=0.2)
-            except queue.Empty:
-                if not proc.is_alive():
-                    raise StartFailed(
-                        f"the {name} process exited ({proc.exitcode}) while loading"
-                    ) from None
-                continue
-            if isinstance(msg, Ready):
-                return
-            if isinstance(msg, WorkerError):
-                raise StartFailed(msg.message)
-        raise StartFailed(f"the {name} process was not ready within {READY_TIMEOUT_S:.0f} s")
+    def _wait_ready(self, q: Any, proc: WorkerProcess, name: str) -> None:
+        try:
+            msg = proc.wait_for(
+                q,
+                READY_TIMEOUT_S,
+                0.2,
+                accept=lambda m: isinstance(m, Ready | WorkerError),
+                cancelled=self._closing.is_set,
+            )
+        except NotReady as exc:
+            if exc.cause == "cancelled":
+                proc.end()
+                raise StartFailed(
+                    f"the runtime closed while the {name} process was loading"
+                ) from None
+            if exc.cause == "exited":
+                raise StartFailed(
+                    f"the {name} process exited ({exc.exitcode}) while loading"
+                ) from None
+            raise StartFailed(
+                f"the {name} process was not ready within {READY_TIMEOUT_S:.0f} s"
+            ) from None
+        if isinstance(msg, WorkerError):
+            raise StartFailed(msg.message)
 
     # --- queries ------------------------------------------------------------------------
     @property
@@ -974,7 +962,7 @@ class Runtime:
         self._complete(trial, result)
         return trial.result or result
 
-    def _kill_hung(self, proc: Any, why: str) -> None:
+    def _kill_hung(self, proc: WorkerProcess, why: str) -> None:
         """A controller that does not answer: the trial it runs ends ``controller_hung``
         (decided by the supervising thread when it sees the process gone)."""
         trial = self._trial
@@ -982,7 +970,7 @@ class Runtime:
             trial.hung = why
         self.faults.append((time.time(), f"controller_hung: {why}; killed and replaced"))
         log.error("controller process %s hung (%s): killing it", proc.pid, why)
-        _end_process(proc)
+        proc.end()
 
     def _supervise(self) -> None:
         """Process liveness: replace a dead controller or adaptation process."""
@@ -1069,7 +1057,7 @@ class Runtime:
                 proc, beat = info.process, info.beat
             if proc is None or beat is None or now < judge_from or not proc.is_alive():
                 continue
-            silent_s = now - beat.value
+            silent_s = beat.silent_s(now)
             if silent_s > SILENT_AFTER_S:
                 if info.silent_since is None:
                     info.silent_since = now - silent_s

@@ -55,7 +55,6 @@ import logging
 import math
 import multiprocessing
 import os
-import queue
 import signal
 import sys
 import threading
@@ -112,6 +111,7 @@ from controller.sim.gait import (
     make_subject,
     simulate,
 )
+from controller.workers import NotReady, WorkerProcess, end_process, parent_alive
 
 logger = logging.getLogger(__name__)
 
@@ -558,7 +558,7 @@ class _Device:
             self._sample_torque()
             self._report_watchdog_trips(events)
             self.ticks += 1
-            if self.ticks % PARENT_CHECK_TICKS == 0 and os.getppid() != parent_pid:
+            if self.ticks % PARENT_CHECK_TICKS == 0 and not parent_alive(parent_pid):
                 logger.error("sim device: parent process %d died; stopping", parent_pid)
                 return "parent_died"
             next_deadline += period_s
@@ -844,11 +844,7 @@ class _ContinuousDevice(_Device):
             self._sample_torque()
             self._report_watchdog_trips(events)
             self.ticks += 1
-            if (
-                parent_pid is not None
-                and self.ticks % PARENT_CHECK_TICKS == 0
-                and os.getppid() != parent_pid
-            ):
+            if self.ticks % PARENT_CHECK_TICKS == 0 and not parent_alive(parent_pid):
                 return "parent_died"
             next_deadline += period_s
             now = time.monotonic()
@@ -961,7 +957,7 @@ def run_device(
     already pointing at the adopting process when this function runs.
     """
     watched_pid = os.getppid() if parent_pid is None else parent_pid
-    if os.getppid() != watched_pid:
+    if not parent_alive(watched_pid):
         logger.error("sim device: parent process %d died before the device started", watched_pid)
         return
     try:
@@ -1025,31 +1021,26 @@ def start_device_process(
     ready: MpQueue[dict[str, Any]] = context.Queue()
     events: MpQueue[dict[str, Any]] = context.Queue()
     shutdown = context.Event()
-    process: BaseProcess = context.Process(  # type: ignore[attr-defined]
-        target=_device_process_main,
-        args=(spec, ready, events, shutdown, os.getpid()),
-        name="hipexo-sim-device",
-        # Ended with its parent on a normal exit; a crash of the parent is seen by the
-        # device's own parent check.
-        daemon=True,
-    )
-    process.start()
-    deadline = time.monotonic() + ready_timeout_s
-    message: dict[str, Any] | None = None
+    # Ended with its parent on a normal exit (daemon); a crash of the parent is seen by
+    # the device's own parent check.
+    worker = WorkerProcess(
+        context,
+        _device_process_main,
+        (spec, ready, events, shutdown, os.getpid()),
+        "hipexo-sim-device",
+    ).start()
+    process: BaseProcess = worker.process
     try:
-        while message is None:
-            try:
-                message = ready.get(timeout=0.1)
-            except queue.Empty:
-                if not process.is_alive():
-                    raise DeviceStartError(
-                        f"sim device process exited with code {process.exitcode} before it "
-                        "was ready"
-                    ) from None
-                if time.monotonic() > deadline:
-                    raise DeviceStartError(
-                        f"sim device process not ready within {ready_timeout_s:.0f} s"
-                    ) from None
+        try:
+            message: dict[str, Any] = worker.wait_for(ready, ready_timeout_s, 0.1)
+        except NotReady as exc:
+            if exc.cause == "exited":
+                raise DeviceStartError(
+                    f"sim device process exited with code {exc.exitcode} before it was ready"
+                ) from None
+            raise DeviceStartError(
+                f"sim device process not ready within {ready_timeout_s:.0f} s"
+            ) from None
         if message.get("kind") != "ready":
             raise DeviceStartError(f"sim device process failed: {message.get('error', message)}")
     except BaseException:
@@ -1064,14 +1055,11 @@ def start_device_process(
 def stop_device_process(
     process: BaseProcess, shutdown: MpEvent, *, timeout_s: float = 5.0
 ) -> int | None:
-    """Ask the device to stop, wait for it, terminate it if it does not; its exit code."""
+    """Ask the device to stop, wait for it, end it (SIGTERM, then SIGKILL) if it does
+    not; its exit code."""
     shutdown.set()
     process.join(timeout_s)
     if process.is_alive():
         logger.error("sim device process %s did not stop; terminating it", process.pid)
-        process.terminate()
-        process.join(1.0)
-        if process.is_alive():  # pragma: no cover - SIGTERM is not ignored
-            process.kill()
-            process.join(1.0)
+        end_process(process, grace_s=1.0, reap_s=1.0)
     return process.exitcode

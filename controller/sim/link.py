@@ -19,7 +19,6 @@ import os
 import queue
 import signal
 import threading
-import time
 from dataclasses import dataclass
 from multiprocessing.context import BaseContext
 from typing import Any
@@ -28,19 +27,13 @@ from controller.config import CanConfig, Config
 from controller.devices import Connection, DeviceStatus, DeviceUnavailable
 from controller.messages import TrialPlan
 from controller.sim.device import DeviceSpec, serve_forever
+from controller.workers import NotReady, WorkerProcess, watch_parent
 
 log = logging.getLogger(__name__)
 
 READY_TIMEOUT_S = 30.0
 #: Device processes kept waiting for their trial.
 SPARES = 2
-
-
-def _watch_parent(shutdown: Any, parent_pid: int) -> None:
-    """End the device when the runtime's process is gone (even if it was killed)."""
-    while not shutdown.wait(0.1):
-        if os.getppid() != parent_pid:
-            shutdown.set()
 
 
 def _warm_main(
@@ -64,7 +57,7 @@ def _warm_main(
         from controller.realtime import apply_scheduling
 
         apply_scheduling(rt[0], max(1, rt[1] - 1), cpu=None)
-    threading.Thread(target=_watch_parent, args=(shutdown, parent_pid), daemon=True).start()
+    watch_parent(parent_pid, shutdown, 0.1)  # ends the device with the runtime's process
     while not shutdown.is_set():
         try:
             spec = specs.get(timeout=0.2)
@@ -84,7 +77,7 @@ def _warm_main(
 
 @dataclass
 class _Warm:
-    process: Any
+    process: WorkerProcess
     specs: Any
     ready: Any
     events: Any
@@ -106,22 +99,11 @@ class SimLink:
 
     def _spawn(self) -> _Warm:
         ctx = self.ctx
-        w = _Warm(None, ctx.Queue(maxsize=1), ctx.Queue(), ctx.Queue(), ctx.Event())
-        w.process = ctx.Process(  # type: ignore[attr-defined]
-            target=_warm_main,
-            args=(
-                w.specs,
-                w.ready,
-                w.events,
-                w.shutdown,
-                os.getpid(),
-                (self.cfg.control.rt_policy, self.cfg.control.rt_priority),
-            ),
-            name="hipexo-sim-device",
-            daemon=True,
-        )
-        w.process.start()
-        return w
+        specs, ready, events, shutdown = ctx.Queue(maxsize=1), ctx.Queue(), ctx.Queue(), ctx.Event()
+        rt = (self.cfg.control.rt_policy, self.cfg.control.rt_priority)
+        args = (specs, ready, events, shutdown, os.getpid(), rt)
+        process = WorkerProcess(ctx, _warm_main, args, "hipexo-sim-device").start()
+        return _Warm(process, specs, ready, events, shutdown)
 
     def open(self) -> None:
         """Keep SPARES processes waiting (two: one trial right after another still finds
@@ -156,15 +138,11 @@ class SimLink:
             warm = self._spawn()
         warm.specs.put(spec)
         self.open()  # a replacement, spawned while this trial walks
-        deadline = time.monotonic() + READY_TIMEOUT_S
-        while True:
-            try:
-                msg = warm.ready.get(timeout=0.05)
-                break
-            except queue.Empty:
-                if not warm.process.is_alive() or time.monotonic() > deadline:
-                    self._stop(warm)
-                    raise DeviceUnavailable("the simulated exoskeleton did not start") from None
+        try:
+            msg = warm.process.wait_for(warm.ready, READY_TIMEOUT_S, 0.05)
+        except NotReady:
+            self._stop(warm)
+            raise DeviceUnavailable("the simulated exoskeleton did not start") from None
         if msg.get("kind") != "ready":
             self._stop(warm)
             raise DeviceUnavailable(f"the simulated exoskeleton failed: {msg.get('error')}")
@@ -203,11 +181,7 @@ class SimLink:
 
     @staticmethod
     def _stop(warm: _Warm) -> None:
-        warm.shutdown.set()
-        warm.process.join(5.0)
-        if warm.process.is_alive():
-            warm.process.terminate()
-            warm.process.join(2.0)
+        warm.process.stop(warm.shutdown, 5.0, grace_s=2.0)
 
     def close(self) -> None:
         with self._lock:
