@@ -72,8 +72,6 @@ from controller.devices import (
     make_device,
 )
 from controller.messages import (
-    AdaptationJob,
-    HeadUpdate,
     Ready,
     ResetAdaptation,
     RuntimePhase,
@@ -89,7 +87,31 @@ from controller.messages import (
     WorkerError,
 )
 from controller.realtime import observed_scheduling
+from controller.relays import (
+    TRIP_BANNER_EVERY_S,
+    AdaptationRelay,
+    TelemetryRelay,
+    receive,
+    relay_canary,
+)
+from controller.trial_phases import (
+    EStopLatched,
+    NotRunning,
+    RuntimeBusy,
+    RuntimeError_,
+    TrialPhases,
+)
 from controller.workers import Heartbeat, NotReady, WorkerProcess
+
+__all__ = [
+    "EStopLatched",
+    "NotRunning",
+    "Runtime",
+    "RuntimeBusy",
+    "RuntimeError_",
+    "StartFailed",
+    "TrialResult",
+]
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
@@ -107,32 +129,14 @@ SILENT_AFTER_S = 0.2
 HUNG_AFTER_S = 2.0
 #: How often the supervising thread looks at the processes.
 SUPERVISE_PERIOD_S = 0.05
-#: At most one watchdog-trip banner per trial this often (a loaded host trips often).
-TRIP_BANNER_EVERY_S = 10.0
 #: How long a warm worker may take to load its models.
 READY_TIMEOUT_S = 120.0
 #: A periodic snapshot of the adaptation state: what a restarted adaptation resumes from.
 SNAPSHOT_EVERY_S = 20.0
 
 
-class RuntimeError_(RuntimeError):
-    """Base of the runtime's refusals; the message is a sentence for a person."""
-
-
-class RuntimeBusy(RuntimeError_):
-    """Another trial is starting, running or stopping."""
-
-
-class EStopLatched(RuntimeError_):
-    """The E-STOP is latched: no trial starts until it is cleared."""
-
-
 class StartFailed(RuntimeError_):
     """A trial could not start; nothing was left running."""
-
-
-class NotRunning(RuntimeError_):
-    """There is no trial to stop."""
 
 
 @dataclass
@@ -309,13 +313,11 @@ class Runtime:
         self.on_telemetry = on_telemetry
         self.with_adaptation = adaptation
         self.ctx = ctx or multiprocessing.get_context("spawn")
+        #: Guards the current processes and their queues (the phases have their own).
         self._lock = threading.Lock()
         #: Held only to decide a trial's final state against a concurrent E-STOP.
         self._end_lock = threading.Lock()
-        self._phase = RuntimePhase.IDLE
-        self._trial: _Trial | None = None
-        self._estop_latched = False
-        self._estop_at: float | None = None
+        self._phases: TrialPhases[_Trial] = TrialPhases()
         self._closing = threading.Event()
         self.controller = _Proc("controller")
         self.adaptation = _Proc("adaptation")
@@ -328,17 +330,15 @@ class Runtime:
         # Created once, shared by every warm controller process this runtime starts.
         self._estop = SharedFlag(ctx_)
         self._stop = SharedFlag(ctx_)
-        # The controller's adaptation queues: new with each controller process (a killed
-        # one may have died holding a queue's lock); the relay threads forward them to
-        # whichever adaptation process is current.
-        self._jobs: Any = ctx_.Queue(maxsize=8)
-        self._results: Any = ctx_.Queue(maxsize=64)
+        # The controller's adaptation queues: new with each controller process; the
+        # relay threads forward them to whichever adaptation process is current.
+        self._relay = AdaptationRelay(ctx_, self._closing, self._on_snapshot)
+        self._telemetry = TelemetryRelay(
+            self._closing, lambda: self._phases.trial, self.telemetry, self.faults, on_telemetry
+        )
         self._open_done = threading.Event()
-        self._ad: dict[str, Any] = {}
         self._commands: Any = None
         self._events: Any = None
-        self._telemetry_q: Any = None
-        self._snapshot_replies: queue.Queue[SnapshotReply] = queue.Queue()
         self._canary: CanaryProcess | None = None
         #: The canary's ticks during the current trial, to judge its missed deadlines.
         self._trial_canary: CanaryMonitor | None = None
@@ -368,10 +368,10 @@ class Runtime:
             self._start_adaptation(None, "manifold_replay")
         for target, name in (
             (self._watch_controller, "runtime-controller"),
-            (self._relay_jobs, "runtime-jobs"),
-            (self._relay_results, "runtime-results"),
-            (self._pump_telemetry, "runtime-telemetry"),
-            (self._pump_canary, "runtime-canary"),
+            (self._relay.run_jobs, "runtime-jobs"),
+            (self._relay.run_results, "runtime-results"),
+            (self._telemetry.run, "runtime-telemetry"),
+            (lambda: relay_canary(self._closing, self._canary_now), "runtime-canary"),
             (self._supervise, "runtime-supervise"),
             (self._heartbeat, "runtime-heartbeat"),
         ):
@@ -382,7 +382,7 @@ class Runtime:
     def close(self) -> None:
         """End any trial (faded to zero), then the processes. Also while :meth:`open` is
         still loading: it gives up, and its processes are ended."""
-        trial = self._trial
+        trial = self._phases.trial
         if trial is not None and trial.ending is None:
             with contextlib.suppress(RuntimeError_):
                 self.stop()
@@ -392,9 +392,10 @@ class Runtime:
         if self._commands is not None:
             with contextlib.suppress(Exception):
                 self._commands.put_nowait(Shutdown())
-        if self._ad.get("control") is not None:
+        control = self._relay.control()
+        if control is not None:
             with contextlib.suppress(Exception):
-                self._ad["control"].put_nowait(Shutdown())
+                control.put_nowait(Shutdown())
         for info in (self.controller, self.adaptation):
             p = info.process
             if p is not None:
@@ -416,7 +417,7 @@ class Runtime:
         ctx = self.ctx
         commands, events, telemetry = ctx.Queue(maxsize=8), ctx.Queue(), ctx.Queue(maxsize=200)
         if self.controller.process is not None:  # a replacement: fresh adaptation queues too
-            self._jobs, self._results = ctx.Queue(maxsize=8), ctx.Queue(maxsize=64)
+            self._relay.renew()
         beat = Heartbeat(ctx)
         tick = ctx.RawValue("d", 0.0)
         t0 = time.monotonic()
@@ -427,8 +428,8 @@ class Runtime:
                 self.cfg,
                 commands,
                 events,
-                self._jobs,
-                self._results,
+                self._relay.jobs,
+                self._relay.results,
                 telemetry,
                 self._stop,
                 self._estop,
@@ -440,7 +441,7 @@ class Runtime:
         ).start()
         self._wait_ready(events, proc, "controller")
         self.load_ms["controller"] = round((time.monotonic() - t0) * 1e3, 1)
-        self._commands, self._events, self._telemetry_q = commands, events, telemetry
+        self._commands, self._events, self._telemetry.source = commands, events, telemetry
         with self._lock:
             self.controller.beat, self.controller.tick = beat, tick
             self.controller.silent_since = None
@@ -461,8 +462,8 @@ class Runtime:
         self.load_ms["adaptation"] = round((time.monotonic() - t0) * 1e3, 1)
         if snapshots is not None:
             control.put(ResetAdaptation(method, snapshots))
+        self._relay.attach(control, jobs, results, replies)
         with self._lock:
-            self._ad = {"control": control, "jobs": jobs, "results": results, "replies": replies}
             self.adaptation.process = proc
 
     @property
@@ -498,13 +499,11 @@ class Runtime:
     # --- queries ------------------------------------------------------------------------
     @property
     def phase(self) -> RuntimePhase:
-        if self._phase is RuntimePhase.IDLE and not self.device.status().available:
-            return RuntimePhase.UNAVAILABLE
-        return self._phase
+        return self._phases.current(self.device.status().available)
 
     @property
     def estop_latched(self) -> bool:
-        return self._estop_latched
+        return self._phases.estop_latched
 
     @property
     def estop_flag(self) -> SharedFlag:
@@ -514,16 +513,16 @@ class Runtime:
 
     @property
     def trial_id(self) -> int | None:
-        trial = self._trial
+        trial = self._phases.trial
         return trial.plan.trial_id if trial is not None else None
 
     @property
     def plan(self) -> TrialPlan | None:
-        trial = self._trial
+        trial = self._phases.trial
         return trial.plan if trial is not None else None
 
     def elapsed_s(self) -> float | None:
-        trial = self._trial
+        trial = self._phases.trial
         if trial is None or trial.started_at is None:
             return None
         return time.monotonic() - trial.started_at
@@ -545,20 +544,11 @@ class Runtime:
     # --- commands -----------------------------------------------------------------------
     def reserve(self) -> None:
         """Claim the exoskeleton for a trial about to start; refuses at once if not free."""
-        with self._lock:
-            if self._estop_latched:
-                raise EStopLatched("the E-STOP is latched; clear it before starting a trial")
-            if self._phase is not RuntimePhase.IDLE:
-                running = self._trial.plan.trial_id if self._trial else None
-                what = f"trial {running} is {self._phase.value}" if running else "a trial"
-                raise RuntimeBusy(f"{what}; stop it before starting another")
-            self._phase = RuntimePhase.STARTING
+        self._phases.reserve()
 
     def release(self) -> None:
         """Give back a reservation that did not lead to a start."""
-        with self._lock:
-            if self._phase is RuntimePhase.STARTING and self._trial is None:
-                self._phase = RuntimePhase.IDLE
+        self._phases.release()
 
     def start(
         self,
@@ -575,12 +565,9 @@ class Runtime:
         """
         entered = time.monotonic()
         requested_at = entered if requested_at is None else requested_at
-        with self._lock:
-            if self._phase is not RuntimePhase.STARTING or self._trial is not None:
-                raise RuntimeBusy("reserve the runtime before starting a trial")
-            trial = _Trial(plan, requested_at, snapshots)
-            self._trial = trial
-            self._trial_canary = CanaryMonitor() if self._canary is not None else None
+        trial = _Trial(plan, requested_at, snapshots)
+        self._phases.begin(trial)
+        self._trial_canary = CanaryMonitor() if self._canary is not None else None
         try:
             if self._estop.is_set():
                 return self._finish_without_start(trial, TrialState.ABORTED, "e-stop")
@@ -594,7 +581,7 @@ class Runtime:
                 raise StartFailed(str(exc)) from None
             trial.prepare_ms = round((time.monotonic() - t_prep) * 1e3, 1)
             self._stop.clear()
-            _drain(self._results)
+            _drain(self._relay.results)
             try:
                 self._commands.put(
                     StartTrial(self._with_connection(plan, trial), requested_at), timeout=1.0
@@ -636,11 +623,10 @@ class Runtime:
             raise StartFailed("the controller process is not running")
 
     def _reset_adaptation(self, method: str, snapshots: tuple[bytes, bytes] | None) -> None:
-        with self._lock:
-            control = self._ad.get("control")
+        control = self._relay.control()
         if control is None:
             return
-        _drain(self._jobs)
+        _drain(self._relay.jobs)
         try:
             control.put(ResetAdaptation(method, snapshots), timeout=1.0)
         except queue.Full:
@@ -656,10 +642,7 @@ class Runtime:
             log.error("controller did not end an abandoned trial")
         with contextlib.suppress(Exception):
             self.device.finish()
-        with self._lock:
-            if self._trial is trial:
-                self._trial = None
-                self._phase = RuntimePhase.IDLE
+        self._phases.ended(trial)
 
     def _finish_without_start(self, trial: _Trial, state: TrialState, why: str) -> TrialResult:
         with self._end_lock:
@@ -681,14 +664,7 @@ class Runtime:
 
         Always answers with a result: a controller that has not ended the trial within
         ``timeout_s`` is killed and the trial ends ``faulted`` (``controller_hung``)."""
-        with self._lock:
-            trial = self._trial
-            if trial is None or self._phase is not RuntimePhase.RUNNING:
-                phase = self._phase.value
-                raise NotRunning(f"no trial is running (the runtime is {phase})")
-            if trial.ending is None:
-                trial.ending = "stop"
-            self._phase = RuntimePhase.STOPPING
+        trial = self._phases.stopping()
         self._stop.set()
         if not trial.ended.wait(timeout_s):
             log.error("trial %s did not end within %.0f s of stop", trial.plan.trial_id, timeout_s)
@@ -707,10 +683,9 @@ class Runtime:
     def estop(self) -> int | None:
         """Zero torque now, latch; the trial (if any) ends ``aborted``. Never blocks."""
         self._estop.set()
-        self._estop_latched = True
-        self._estop_at = time.time()
+        self._phases.latch_estop()
         with self._end_lock:
-            trial = self._trial
+            trial = self._phases.trial
             if trial is None or trial.decided:
                 return None  # nothing runs (or its end was recorded just before)
             trial.ending = "estop"
@@ -718,19 +693,14 @@ class Runtime:
 
     def clear_estop(self) -> None:
         """Release the latch; refused while a trial is still ending."""
-        with self._lock:
-            if self._trial is not None:
-                raise RuntimeBusy("the trial is still ending; clear the E-STOP once it has ended")
-            self._estop.clear()
-            self._estop_latched = False
-            self._estop_at = None
+        self._phases.clear_estop(self._estop)
 
     def estop_since(self) -> float | None:
-        return self._estop_at
+        return self._phases.estop_at
 
     def wait(self, timeout_s: float | None = None) -> TrialResult | None:
         """Wait for the current trial to end by itself (its duration, a fault)."""
-        trial = self._trial
+        trial = self._phases.trial
         if trial is None:
             return self.last_result
         trial.ended.wait(timeout_s)
@@ -774,17 +744,15 @@ class Runtime:
             self.release()
 
     def snapshot(self, timeout_s: float = 5.0) -> SnapshotReply | None:
+        control = self._relay.control()
         with self._lock:
-            control = self._ad.get("control")
             proc = self.adaptation.process
         if control is None or proc is None or not proc.is_alive():
             return None
-        with contextlib.suppress(queue.Empty):
-            while True:
-                self._snapshot_replies.get_nowait()
+        self._relay.forget_replies()
         try:
             control.put(SnapshotRequest("requested"), timeout=1.0)
-            return self._snapshot_replies.get(timeout=timeout_s)
+            return self._relay.snapshot_replies.get(timeout=timeout_s)
         except (queue.Empty, queue.Full):
             log.error("the adaptation process did not answer a snapshot request")
             return None
@@ -793,22 +761,12 @@ class Runtime:
     def _watch_controller(self) -> None:
         """Events from the controller process: started, ended, errors."""
         while not self._closing.is_set():
-            events = self._events
-            try:
-                msg = events.get(timeout=0.1)
-            except queue.Empty:
-                continue
-            except (EOFError, OSError, ValueError):
-                time.sleep(0.05)
-                continue
-            trial = self._trial
+            msg = receive(self._events, 0.1)
+            trial = self._phases.trial
             if isinstance(msg, TrialStarted):
                 if trial is not None and trial.plan.trial_id == msg.trial_id:
                     trial.first_tick_ms = msg.first_tick_ms
-                    with self._lock:
-                        trial.started_at = time.monotonic()
-                        if self._phase is RuntimePhase.STARTING:
-                            self._phase = RuntimePhase.RUNNING
+                    self._phases.started(trial)
             elif isinstance(msg, TrialEnded):
                 if trial is not None and trial.plan.trial_id == msg.trial_id:
                     self._on_trial_ended(trial, msg)
@@ -874,15 +832,6 @@ class Runtime:
         for key in ("missed_explained", "missed_unexplained", "missed_unjudged"):
             loop[key] = judged.get(key)
 
-    def _pump_canary(self) -> None:
-        while not self._closing.wait(0.2):
-            canary, monitor = self._canary, self._trial_canary
-            if canary is None:
-                return
-            for item in canary.take():
-                if monitor is not None:
-                    monitor.add(item)
-
     def _device_report(self, trial: _Trial, summary: dict[str, Any]) -> dict[str, Any]:
         """The device's report of the trial, with its motor watchdog trips counted: as
         the simulated motors reported them, or, where a device cannot say (a real bus),
@@ -935,10 +884,7 @@ class Runtime:
         except Exception:
             log.exception("storing trial %s failed", result.trial_id)
         finally:
-            with self._lock:
-                if self._trial is trial:
-                    self._trial = None
-                    self._phase = RuntimePhase.IDLE
+            self._phases.ended(trial)
             trial.ended.set()
 
     def _force_end(self, trial: _Trial, fault: str) -> TrialResult:
@@ -965,7 +911,7 @@ class Runtime:
     def _kill_hung(self, proc: WorkerProcess, why: str) -> None:
         """A controller that does not answer: the trial it runs ends ``controller_hung``
         (decided by the supervising thread when it sees the process gone)."""
-        trial = self._trial
+        trial = self._phases.trial
         if trial is not None and not trial.ended.is_set() and trial.hung is None:
             trial.hung = why
         self.faults.append((time.time(), f"controller_hung: {why}; killed and replaced"))
@@ -980,7 +926,7 @@ class Runtime:
             if ctrl is not None and not ctrl.is_alive() and not self._closing.is_set():
                 code = ctrl.exitcode
                 self.controller.restarts += 1
-                trial = self._trial
+                trial = self._phases.trial
                 hung = trial.hung if trial is not None else None
                 if hung is None:  # a hung one was announced when it was killed
                     self.faults.append((time.time(), f"controller process exited ({code})"))
@@ -1011,7 +957,7 @@ class Runtime:
             ):
                 self.adaptation.restarts += 1
                 self.faults.append((time.time(), f"adaptation process exited ({ad.exitcode})"))
-                trial = self._trial
+                trial = self._phases.trial
                 snaps = trial.latest_snapshot or trial.snapshots if trial is not None else None
                 method = trial.plan.method if trial is not None else "manifold_replay"
                 try:
@@ -1019,7 +965,7 @@ class Runtime:
                 except Exception:
                     log.exception("could not restart the adaptation process")
                     time.sleep(1.0)
-            trial = self._trial
+            trial = self._phases.trial
             if (
                 trial is not None
                 and trial.started_at is not None
@@ -1027,8 +973,7 @@ class Runtime:
                 and time.monotonic() - last_snap > SNAPSHOT_EVERY_S
             ):
                 last_snap = time.monotonic()
-                with self._lock:
-                    control = self._ad.get("control")
+                control = self._relay.control()
                 if control is not None:
                     with contextlib.suppress(queue.Full):
                         control.put_nowait(SnapshotRequest("periodic"))
@@ -1048,7 +993,7 @@ class Runtime:
                 judge_from = now + 3 * SUPERVISE_PERIOD_S
             last = now
             n += 1
-            trial = self._trial
+            trial = self._phases.trial
             if trial is not None and n % 5 == 0 and trial.started_at is not None:
                 with contextlib.suppress(Exception):
                     self._poll_trips(trial)
@@ -1072,94 +1017,12 @@ class Runtime:
                 why = f"the controller process did not answer for {silent_s * 1e3:.0f} ms"
                 self._kill_hung(proc, why)
 
-    def _relay_jobs(self) -> None:
-        """Controller -> adaptation, woken by data (no polling interval)."""
-        while not self._closing.is_set():
-            try:
-                job = self._jobs.get(timeout=0.2)
-            except queue.Empty:
-                continue
-            except (EOFError, OSError, ValueError):
-                return
-            if not isinstance(job, AdaptationJob):
-                continue
-            with self._lock:
-                target = self._ad.get("jobs")
-            if target is not None:
-                with contextlib.suppress(queue.Full):
-                    target.put_nowait(job)  # dropped if adaptation is behind or restarting
+    def _on_snapshot(self, reply: SnapshotReply) -> None:
+        """The adaptation state's latest snapshot: what a restarted adaptation resumes
+        from."""
+        trial = self._phases.trial
+        if trial is not None:
+            trial.latest_snapshot = reply.blobs
 
-    def _relay_results(self) -> None:
-        """Adaptation -> controller (and snapshot replies to whoever asked)."""
-        while not self._closing.is_set():
-            with self._lock:
-                results, replies = self._ad.get("results"), self._ad.get("replies")
-            if results is None:
-                time.sleep(0.05)
-                continue
-            try:
-                msg = results.get(timeout=0.1)
-            except queue.Empty:
-                msg = None
-            except (EOFError, OSError, ValueError):
-                time.sleep(0.05)
-                continue
-            if isinstance(msg, HeadUpdate):
-                with contextlib.suppress(queue.Full):
-                    self._results.put_nowait(msg)
-            if replies is None:
-                continue
-            with contextlib.suppress(queue.Empty, EOFError, OSError, ValueError):
-                while True:
-                    reply = replies.get_nowait()
-                    if isinstance(reply, SnapshotReply):
-                        trial = self._trial
-                        if trial is not None:
-                            trial.latest_snapshot = reply.blobs
-                        self._snapshot_replies.put(reply)
-
-    def _note_stalls(self, trial: _Trial, batch: TelemetryBatch) -> None:
-        """A gap in the controller's commands (seen in its loop health): raised in
-        :attr:`faults` when it happens (at most once per :data:`TRIP_BANNER_EVERY_S`)."""
-        n = batch.loop.stalls
-        if n <= trial.loop_stalls_seen:
-            return
-        trial.loop_stalls_seen = n
-        now = time.monotonic()
-        if now - trial.stall_banner_at < TRIP_BANNER_EVERY_S:
-            return
-        trial.stall_banner_at = now
-        self.faults.append(
-            (
-                time.time(),
-                f"the controller's commands stopped during trial {trial.plan.trial_id} "
-                f"({n} gap(s), longest {batch.loop.longest_stall_ms:.0f} ms): the motors' "
-                "watchdog zeroed torque, which faded in again from zero",
-            )
-        )
-
-    def _pump_telemetry(self) -> None:
-        while not self._closing.is_set():
-            q = self._telemetry_q
-            if q is None:
-                time.sleep(0.05)
-                continue
-            try:
-                batch = q.get(timeout=0.1)
-            except queue.Empty:
-                continue
-            except (EOFError, OSError, ValueError):
-                time.sleep(0.05)
-                continue
-            if not isinstance(batch, TelemetryBatch):
-                continue
-            trial = self._trial
-            if trial is None or trial.plan.trial_id != batch.trial_id:
-                continue  # a batch of a trial that has ended
-            self._note_stalls(trial, batch)
-            self.telemetry.append(batch)
-            if self.on_telemetry is not None:
-                try:
-                    self.on_telemetry(batch)
-                except Exception:
-                    log.exception("telemetry consumer failed")
+    def _canary_now(self) -> tuple[CanaryProcess | None, CanaryMonitor | None]:
+        return self._canary, self._trial_canary
