@@ -324,6 +324,24 @@ class Dashboard:
         )
         gui.set_panel_label("hipexo — visit")
 
+        self._build_safety(gui)
+        self._build_visit_folder(gui)
+        self._build_bringup_folder(gui)
+        self._build_trial_folder(gui)
+        with gui.add_folder("Gait manifold"):
+            self.manifold_md = gui.add_markdown(self._manifold_legend(None))
+        with gui.add_folder("Loop health"):
+            self.loop_md = gui.add_markdown("")
+
+        self._build_plots()
+        self.scene = ManifoldScene(self.server.scene, self.grid_pc, self.grid_dur)
+        self.scene.build()
+        self.server.initial_camera.position = (2.5, -40.0, 20.0)
+        self.server.initial_camera.look_at = (2.5, 0.0, 5.0)
+        self._render_text()
+        self._sync_controls()
+
+    def _build_safety(self, gui: viser.GuiApi) -> None:
         # Safety first, in a panel of its own above the visit's controls: whatever
         # scrolls, E-STOP, Clear E-STOP and the status line stay on screen.
         self.safety_panel = gui.add_panel()
@@ -358,6 +376,7 @@ class Dashboard:
         # right of the left-docked region, so nothing it shows covers E-STOP here.
         self.safety_panel.dock_above(gui.main_panel)
 
+    def _build_visit_folder(self, gui: viser.GuiApi) -> None:
         with gui.add_folder("Subject and visit"):
             self.code_input = gui.add_text(
                 "Subject code", "", hint="Pseudonymous code (never a name), e.g. S014."
@@ -389,6 +408,7 @@ class Dashboard:
                 lambda _e: self._submit("closing the visit", self._close_visit)
             )
 
+    def _build_bringup_folder(self, gui: viser.GuiApi) -> None:
         with gui.add_folder("Bring-up", expand_by_default=True):
             self.zero_button = gui.add_button(
                 "Zero (patient standing)",
@@ -415,6 +435,7 @@ class Dashboard:
                 self.direction_buttons.append(button)
             self.bringup_md = gui.add_markdown("No visit open.")
 
+    def _build_trial_folder(self, gui: viser.GuiApi) -> None:
         with gui.add_folder("Trial"):
             self.task_dropdown = gui.add_dropdown(
                 "Task",
@@ -457,19 +478,6 @@ class Dashboard:
                 lambda _e: self._submit("stopping the trial", self._stop_trial)
             )
             self.trial_md = gui.add_markdown("")
-
-        with gui.add_folder("Gait manifold"):
-            self.manifold_md = gui.add_markdown(self._manifold_legend(None))
-        with gui.add_folder("Loop health"):
-            self.loop_md = gui.add_markdown("")
-
-        self._build_plots()
-        self.scene = ManifoldScene(self.server.scene, self.grid_pc, self.grid_dur)
-        self.scene.build()
-        self.server.initial_camera.position = (2.5, -40.0, 20.0)
-        self.server.initial_camera.look_at = (2.5, 0.0, 5.0)
-        self._render_text()
-        self._sync_controls()
 
     def _chart(
         self,
@@ -560,6 +568,13 @@ class Dashboard:
         assert self.server is not None
         gui = self.server.gui
         panel = gui.add_panel()
+        self._build_live_tab(gui, panel)
+        self._build_history_tab(gui, panel)
+        self._build_review_tab(gui, panel)
+        panel.dock_right()
+        panel.set_width(520)
+
+    def _build_live_tab(self, gui: viser.GuiApi, panel: Any) -> None:
         with panel.add_tab("Live data", viser.Icon.CHART_LINE):
             self.live_title_md = gui.add_markdown("**No trial yet** — plots appear at Start trial.")
             with gui.add_folder("Torque tracking"):
@@ -616,6 +631,8 @@ class Dashboard:
                 )
                 self.latency_plot = self._latency_chart("Update latency per leg (ms)")
                 self.latency_md = gui.add_markdown("")
+
+    def _build_history_tab(self, gui: viser.GuiApi, panel: Any) -> None:
         with panel.add_tab("History", viser.Icon.LIST):
             self.history_md = gui.add_markdown("Start a session to see the subject's visits.")
             self.progress_md = gui.add_markdown("")
@@ -666,6 +683,8 @@ class Dashboard:
                     "downloading the recording", lambda: self._download(e.client)
                 )
             )
+
+    def _build_review_tab(self, gui: viser.GuiApi, panel: Any) -> None:
         with panel.add_tab("Review", viser.Icon.HISTORY):
             self.review_md = gui.add_markdown(
                 "Choose a finished trial in **History** and press **Review trial**."
@@ -684,8 +703,6 @@ class Dashboard:
             }
             self.review_phase = self._phase_chart("Gait phase (% of cycle), recorded")
             self.review_latency = self._latency_chart("Update latency per leg (ms), recorded")
-        panel.dock_right()
-        panel.set_width(520)
 
     def _manifold_legend(self, extra: str | None) -> str:
         lo, hi = self.rmse_low, self.rmse_high
