@@ -88,8 +88,38 @@ TAB_TITLE = (
 )
 
 
+class TrialView(enum.Enum):
+    """The shown trial as the page knows it (the value: how the page writes it); the
+    page's own input to :class:`PageState`. A faulted trial's text adds its reason."""
+
+    NONE = "no trial yet"
+    STARTING = "starting…"
+    NOT_STARTED = "not started"
+    RUNNING = "running"
+    STOPPING = "stopping…"
+    ENDING = "ending…"
+    COMPLETED = "completed"
+    ABORTED = "aborted"
+    ABORTED_ESTOP = "aborted (E-STOP)"
+    FAULTED = "faulted"
+
+    @property
+    def live(self) -> bool:
+        """The runtime still runs the trial (its telemetry is the live plots')."""
+        return self in (TrialView.RUNNING, TrialView.STOPPING)
+
+    @property
+    def unfinished(self) -> bool:
+        """Running, stopping, or ended and its final state not read yet."""
+        return self.live or self is TrialView.ENDING
+
+    def text(self, fault: str | None = None) -> str:
+        return f"faulted: {fault}" if self is TrialView.FAULTED and fault else self.value
+
+
 class PageState(enum.Enum):
-    """The page's one state: the status line and every control derive from it."""
+    """The page's one state (the value: the status line's words); every control's
+    enabled state and the E-STOP's look derive from it."""
 
     NO_VISIT = "no visit open"
     READY = "ready"
@@ -103,6 +133,46 @@ class PageState(enum.Enum):
     @property
     def trial_active(self) -> bool:
         return self in (PageState.STARTING, PageState.RUNNING, PageState.STOPPING)
+
+    @property
+    def holds_setup(self) -> bool:
+        """A trial is on (or its end not yet read): subject, visit and trial settings
+        stay as they are."""
+        return self.trial_active or self is PageState.ENDING
+
+    @property
+    def can_start(self) -> bool:
+        return self is PageState.READY
+
+    @property
+    def can_stop(self) -> bool:
+        return self is PageState.RUNNING
+
+    @property
+    def latched(self) -> bool:
+        return self is PageState.LATCHED
+
+    @property
+    def estop_label(self) -> str:
+        """A latched E-STOP looks latched: its label and colour say so until cleared."""
+        return "E-STOP LATCHED" if self.latched else "E-STOP"
+
+    @property
+    def estop_colour(self) -> str:
+        return "dark" if self.latched else "red"
+
+    @property
+    def clear_colour(self) -> str | None:
+        return "orange" if self.latched else None
+
+
+#: The page state of a trial the page itself is starting, running, stopping or ending.
+_TRIAL_PAGE_STATE = {
+    TrialView.STARTING: PageState.STARTING,
+    TrialView.STOPPING: PageState.STOPPING,
+    TrialView.RUNNING: PageState.RUNNING,
+    TrialView.ENDING: PageState.ENDING,
+}
 
 
 def _set_if_changed(handle: Any, attr: str, value: Any) -> None:
@@ -262,7 +332,8 @@ class Dashboard:
         self.message = "Enter a subject code and press Start session."
         self.trial_id: int | None = None  # the trial shown (running or last finished)
         self.trial_info: dict[str, Any] | None = None
-        self.trial_state = "no trial yet"
+        self.trial_state = TrialView.NONE
+        self.trial_fault: str | None = None  # a faulted trial's reason
         self.elapsed_s = 0.0
         self._pending_final: int | None = None  # a trial that ended; its final state unread
         self._confirm_until = 0.0  # an assisted trial without zero: confirmed until then
@@ -756,7 +827,7 @@ class Dashboard:
         with self._lock:
             self.subject, self.session = None, None
             self.visits, self.progress = [], None
-        self.trial_id, self.trial_info, self.trial_state = None, None, "no trial yet"
+        self.trial_id, self.trial_info, self.trial_state = None, None, TrialView.NONE
         self._reset_live(None, keep_bins=False)
         self._clear_review()
         self._render_history()
@@ -794,7 +865,7 @@ class Dashboard:
                 f"Visit {n} started for {subject['code']} ({how}); "
                 f"{sess['restored_bins']} bins restored."
             )
-        self.trial_id, self.trial_info, self.trial_state = None, None, "no trial yet"
+        self.trial_id, self.trial_info, self.trial_state = None, None, TrialView.NONE
         self._reset_live(None, keep_bins=False)
         self._load_visit_bins()
         self._refresh_history()
@@ -843,7 +914,7 @@ class Dashboard:
         if req.assist and not zeroed and sess_id is not None:
             self._confirmed_visit = sess_id  # asked once per visit
         self._confirm_until = 0.0
-        self.trial_state = "starting…"
+        self.trial_state = TrialView.STARTING
         self._render_text()
         try:
             trial_id = self.actions.start_trial(
@@ -854,20 +925,20 @@ class Dashboard:
             redonned: Any = self.redonned_checkbox  # (viser types ``value`` read-only)
             redonned.value = False
         except Refused:
-            self.trial_state = "not started"
+            self.trial_state = TrialView.NOT_STARTED
             raise
         kind = "assisted" if req.assist else "transparent"
         self.message = f"Trial {trial_id} ({kind}) running: {req.task} at {req.speed_mps:g} m/s."
         # Stay busy until the refresh thread has picked the trial up, so Start trial
         # cannot be clicked twice in between.
-        self._wait_for(lambda: self.trial_id == trial_id and self.trial_state == "running")
+        self._wait_for(lambda: self.trial_id == trial_id and self.trial_state is TrialView.RUNNING)
 
     def _stop_trial(self) -> None:
-        self.trial_state = "stopping…"
+        self.trial_state = TrialView.STOPPING
         self._render_text()
         trial_id = self.actions.stop_trial()
         self.message = f"Trial {trial_id} stopped."
-        self._wait_for(lambda: self.trial_state not in ("running", "stopping…", "ending…"))
+        self._wait_for(lambda: not self.trial_state.unfinished)
 
     def _wait_for(self, done: Callable[[], bool], timeout_s: float = 3.0) -> None:
         deadline = time.monotonic() + timeout_s
@@ -1180,14 +1251,9 @@ class Dashboard:
         """The one state of the page, from the supervisor's status and the page's own."""
         if self._latched():
             return PageState.LATCHED
-        if self.trial_state == "starting…":
-            return PageState.STARTING
-        if self.trial_state == "stopping…":
-            return PageState.STOPPING
-        if self.trial_state == "running":
-            return PageState.RUNNING
-        if self.trial_state == "ending…":
-            return PageState.ENDING
+        of_trial = _TRIAL_PAGE_STATE.get(self.trial_state)
+        if of_trial is not None:
+            return of_trial
         if not self._device_available():
             return PageState.UNAVAILABLE
         if self.session is None:
@@ -1202,8 +1268,8 @@ class Dashboard:
         if self.trial_id is None:
             return "none yet" if state is not PageState.STARTING else "starting"
         kind = "transparent" if not (self.trial_info or {}).get("assist", True) else "assisted"
-        shown = self.trial_state
-        if state is PageState.LATCHED and self.trial_state in ("running", "stopping…", "ending…"):
+        shown = self.trial_state.text(self.trial_fault)
+        if state.latched and self.trial_state.unfinished:
             shown = "aborting (E-STOP)"
         if short:
             shown = shown.split(":", 1)[0]
@@ -1223,9 +1289,9 @@ class Dashboard:
     def _sync_controls_locked(self) -> None:
         state = self.page_state()
         busy = self.busy is not None
-        active = state.trial_active or state is PageState.ENDING
+        active = state.holds_setup
         has_session = self.session is not None
-        latched = state is PageState.LATCHED
+        latched = state.latched
         visit = self._visit_row()
         finished = visit is not None and any(t.state.final for t in visit.trials)
         has_choice = bool(self._review_choices)
@@ -1234,8 +1300,8 @@ class Dashboard:
             (self.session_button, busy or active),
             (self.code_input, busy or active),
             (self.fresh_checkbox, busy or active),
-            (self.start_button, busy or state is not PageState.READY),
-            (self.stop_button, busy or state is not PageState.RUNNING),
+            (self.start_button, busy or not state.can_start),
+            (self.stop_button, busy or not state.can_stop),
             (self.clear_button, busy or not latched),
             # Close visit stays enabled during a trial: it answers with a sentence instead.
             (self.close_button, busy or not has_session),
@@ -1251,10 +1317,9 @@ class Dashboard:
             disabled.append((h, busy or active))
         for handle, off in disabled:
             _set_if_changed(handle, "disabled", off)
-        # A latched E-STOP looks latched: its label and colour say so until cleared.
-        _set_if_changed(self.estop_button, "label", "E-STOP LATCHED" if latched else "E-STOP")
-        _set_if_changed(self.estop_button, "color", "dark" if latched else "red")
-        _set_if_changed(self.clear_button, "color", "orange" if latched else None)
+        _set_if_changed(self.estop_button, "label", state.estop_label)
+        _set_if_changed(self.estop_button, "color", state.estop_colour)
+        _set_if_changed(self.clear_button, "color", state.clear_colour)
 
     def status_line(self) -> str:
         """One line: subject, visit, trial, state, device, from the one page state."""
@@ -1315,7 +1380,7 @@ class Dashboard:
                 f"{device.get('reason') or 'no reason given'}. Records and exports still "
                 "work; trials cannot start."
             )
-        if state is PageState.LATCHED:
+        if state.latched:
             lines.append(
                 '<div style="background:#b00020;color:white;padding:4px 8px;'
                 'border-radius:4px;font-weight:bold">E-STOP LATCHED — torque is zero. '
@@ -1374,20 +1439,17 @@ class Dashboard:
             or old.get("device") != self.status.get("device")
             or old.get("faults") != self.status.get("faults")
         )
-        live_states = ("running", "stopping…")
-        if running_id is not None and (
-            running_id != self.trial_id or self.trial_state not in live_states
-        ):
+        if running_id is not None and (running_id != self.trial_id or not self.trial_state.live):
             if running_id != self.trial_id:
                 self._reset_live(running_id)
             self.trial_id, self.trial_info = running_id, dict(trial or {})
-            self.trial_state = "running"
+            self.trial_state = TrialView.RUNNING
             self.elapsed_s = 0.0
             self._pending_final = None
             changed = True
-        elif running_id is None and self.trial_state in live_states:
+        elif running_id is None and self.trial_state.live:
             self._pending_final = self.trial_id
-            self.trial_state = "ending…"
+            self.trial_state = TrialView.ENDING
             changed = True
         if self._pending_final is not None:
             changed |= self._read_final_state(self._pending_final)
@@ -1426,11 +1488,11 @@ class Dashboard:
             return False  # not written yet; try on the next tick
         self._pending_final = None
         if row.state is TrialState.ABORTED:
-            self.trial_state = "aborted (E-STOP)" if self._latched() else "aborted"
+            self.trial_state = TrialView.ABORTED_ESTOP if self._latched() else TrialView.ABORTED
         elif row.state is TrialState.FAULTED:
-            self.trial_state = f"faulted: {row.fault}" if row.fault else "faulted"
+            self.trial_state, self.trial_fault = TrialView.FAULTED, row.fault
         else:
-            self.trial_state = row.state.value
+            self.trial_state = TrialView.COMPLETED
         if row.duration_s is not None:
             self.elapsed_s = row.duration_s
         return True
