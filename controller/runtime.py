@@ -15,7 +15,10 @@ starts in well under a second instead of paying interpreter start-up and model l
 
 **States.** ``idle -> starting -> running -> stopping -> idle`` (:class:`RuntimePhase`).
 One trial at a time: :meth:`reserve` is the only way in, and a second caller is refused
-at once (:class:`RuntimeBusy`) rather than queued behind the first.
+at once (:class:`RuntimeBusy`) rather than queued behind the first. The transitions are
+:class:`controller.trial_phases.TrialPhases`; the relay threads (adaptation jobs and
+updates, telemetry, the canary) are in :mod:`controller.relays`; the processes are
+spawned, waited for and ended by :class:`controller.workers.WorkerProcess`.
 
 **E-STOP always wins.** :meth:`estop` sets a latch and an event shared with the
 controller process and returns at once; it never waits for a lock held by a start or a
