@@ -15,7 +15,10 @@ starts in well under a second instead of paying interpreter start-up and model l
 
 **States.** ``idle -> starting -> running -> stopping -> idle`` (:class:`RuntimePhase`).
 One trial at a time: :meth:`reserve` is the only way in, and a second caller is refused
-at once (:class:`RuntimeBusy`) rather than queued behind the first.
+at once (:class:`RuntimeBusy`) rather than queued behind the first. The transitions are
+:class:`controller.trial_phases.TrialPhases`; the relay threads (adaptation jobs and
+updates, telemetry, the canary) are in :mod:`controller.relays`; the processes are
+spawned, waited for and ended by :class:`controller.workers.WorkerProcess`.
 
 **E-STOP always wins.** :meth:`estop` sets a latch and an event shared with the
 controller process and returns at once; it never waits for a lock held by a start or a
@@ -33,7 +36,7 @@ latest snapshot; the loop keeps its weights and deadlines meanwhile.
 **Heartbeat.** The controller process beats every 50 ms and its loop stamps every tick
 (shared doubles, no lock). A controller silent for :data:`SILENT_AFTER_S` is known (status
 ``answering: false``); silent past ``[control] stall_fault_s`` it is hung: SIGTERM, then
-SIGKILL after :data:`KILL_GRACE_S`, the trial ends ``faulted`` (``controller_hung``) with
+SIGKILL after ``workers.KILL_GRACE_S``, the trial ends ``faulted`` (``controller_hung``) with
 its recording recovered, and a fresh controller is started. The flags the runtime shares
 with its controllers (stop, E-STOP) take no lock either, so a process stopped or killed in
 the middle of reading one can never block a Stop or an E-STOP. Stop answers within
@@ -72,8 +75,6 @@ from controller.devices import (
     make_device,
 )
 from controller.messages import (
-    AdaptationJob,
-    HeadUpdate,
     Ready,
     ResetAdaptation,
     RuntimePhase,
@@ -89,8 +90,33 @@ from controller.messages import (
     WorkerError,
 )
 from controller.realtime import observed_scheduling
+from controller.relays import (
+    TRIP_BANNER_EVERY_S,
+    AdaptationRelay,
+    TelemetryRelay,
+    receive,
+    relay_canary,
+)
 from controller.spec import TrialSpec
 from controller.tasks import Task
+from controller.trial_phases import (
+    EStopLatched,
+    NotRunning,
+    RuntimeBusy,
+    RuntimeError_,
+    TrialPhases,
+)
+from controller.workers import Heartbeat, NotReady, WorkerProcess
+
+__all__ = [
+    "EStopLatched",
+    "NotRunning",
+    "Runtime",
+    "RuntimeBusy",
+    "RuntimeError_",
+    "StartFailed",
+    "TrialResult",
+]
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
@@ -110,36 +136,16 @@ SILENT_AFTER_S = 0.2
 #: shown, after SILENT_AFTER_S). Host stalls of a few hundred ms happen on a loaded
 #: computer; the loop's own stall check already faults the trial and zeroes the torque.
 HUNG_AFTER_S = 2.0
-#: Between SIGTERM and SIGKILL of a hung controller.
-KILL_GRACE_S = 0.5
 #: How often the supervising thread looks at the processes.
 SUPERVISE_PERIOD_S = 0.05
-#: At most one watchdog-trip banner per trial this often (a loaded host trips often).
-TRIP_BANNER_EVERY_S = 10.0
 #: How long a warm worker may take to load its models.
 READY_TIMEOUT_S = 120.0
 #: A periodic snapshot of the adaptation state: what a restarted adaptation resumes from.
 SNAPSHOT_EVERY_S = 20.0
 
 
-class RuntimeError_(RuntimeError):
-    """Base of the runtime's refusals; the message is a sentence for a person."""
-
-
-class RuntimeBusy(RuntimeError_):
-    """Another trial is starting, running or stopping."""
-
-
-class EStopLatched(RuntimeError_):
-    """The E-STOP is latched: no trial starts until it is cleared."""
-
-
 class StartFailed(RuntimeError_):
     """A trial could not start; nothing was left running."""
-
-
-class NotRunning(RuntimeError_):
-    """There is no trial to stop."""
 
 
 @dataclass
@@ -191,7 +197,7 @@ class _Proc:
     process: Any = None
     restarts: int = 0
     #: The controller's heartbeat and latest tick (time.monotonic(), shared doubles).
-    beat: Any = None
+    beat: Heartbeat | None = None
     tick: Any = None
     silent_since: float | None = None
 
@@ -203,7 +209,7 @@ class _Proc:
             "restarts": self.restarts,
         }
         if self.beat is not None:
-            silent_ms = max(0.0, (time.monotonic() - self.beat.value) * 1e3)
+            silent_ms = max(0.0, self.beat.silent_s() * 1e3)
             out["answering"] = out["alive"] and silent_ms < SILENT_AFTER_S * 1e3
             out["silent_ms"] = round(silent_ms, 1)
         return out
@@ -291,19 +297,6 @@ def _recover_recording(out: Path) -> None:
     log.warning("recovered %s: %s", out, report.describe())
 
 
-def _end_process(proc: Any, grace_s: float = KILL_GRACE_S) -> None:
-    """SIGTERM, then SIGKILL after ``grace_s`` (a stopped process only dies of SIGKILL)."""
-    if proc.pid is None or not proc.is_alive():
-        return
-    with contextlib.suppress(ProcessLookupError):
-        os.kill(proc.pid, signal.SIGTERM)
-    proc.join(grace_s)
-    if proc.is_alive():
-        with contextlib.suppress(ProcessLookupError):
-            os.kill(proc.pid, signal.SIGKILL)
-        proc.join(2.0)
-
-
 def _drain(q: Any) -> None:
     with contextlib.suppress(Exception):
         while True:
@@ -329,13 +322,11 @@ class Runtime:
         self.on_telemetry = on_telemetry
         self.with_adaptation = adaptation
         self.ctx = ctx or multiprocessing.get_context("spawn")
+        #: Guards the current processes and their queues (the phases have their own).
         self._lock = threading.Lock()
         #: Held only to decide a trial's final state against a concurrent E-STOP.
         self._end_lock = threading.Lock()
-        self._phase = RuntimePhase.IDLE
-        self._trial: _Trial | None = None
-        self._estop_latched = False
-        self._estop_at: float | None = None
+        self._phases: TrialPhases[_Trial] = TrialPhases()
         self._closing = threading.Event()
         self.controller = _Proc("controller")
         self.adaptation = _Proc("adaptation")
@@ -348,17 +339,15 @@ class Runtime:
         # Created once, shared by every warm controller process this runtime starts.
         self._estop = SharedFlag(ctx_)
         self._stop = SharedFlag(ctx_)
-        # The controller's adaptation queues: new with each controller process (a killed
-        # one may have died holding a queue's lock); the relay threads forward them to
-        # whichever adaptation process is current.
-        self._jobs: Any = ctx_.Queue(maxsize=8)
-        self._results: Any = ctx_.Queue(maxsize=64)
+        # The controller's adaptation queues: new with each controller process; the
+        # relay threads forward them to whichever adaptation process is current.
+        self._relay = AdaptationRelay(ctx_, self._closing, self._on_snapshot)
+        self._telemetry = TelemetryRelay(
+            self._closing, lambda: self._phases.trial, self.telemetry, self.faults, on_telemetry
+        )
         self._open_done = threading.Event()
-        self._ad: dict[str, Any] = {}
         self._commands: Any = None
         self._events: Any = None
-        self._telemetry_q: Any = None
-        self._snapshot_replies: queue.Queue[SnapshotReply] = queue.Queue()
         self._canary: CanaryProcess | None = None
         #: The canary's ticks during the current trial, to judge its missed deadlines.
         self._trial_canary: CanaryMonitor | None = None
@@ -388,10 +377,10 @@ class Runtime:
             self._start_adaptation(None, "manifold_replay")
         for target, name in (
             (self._watch_controller, "runtime-controller"),
-            (self._relay_jobs, "runtime-jobs"),
-            (self._relay_results, "runtime-results"),
-            (self._pump_telemetry, "runtime-telemetry"),
-            (self._pump_canary, "runtime-canary"),
+            (self._relay.run_jobs, "runtime-jobs"),
+            (self._relay.run_results, "runtime-results"),
+            (self._telemetry.run, "runtime-telemetry"),
+            (lambda: relay_canary(self._closing, self._canary_now), "runtime-canary"),
             (self._supervise, "runtime-supervise"),
             (self._heartbeat, "runtime-heartbeat"),
         ):
@@ -402,7 +391,7 @@ class Runtime:
     def close(self) -> None:
         """End any trial (faded to zero), then the processes. Also while :meth:`open` is
         still loading: it gives up, and its processes are ended."""
-        trial = self._trial
+        trial = self._phases.trial
         if trial is not None and trial.ending is None:
             with contextlib.suppress(RuntimeError_):
                 self.stop()
@@ -412,14 +401,14 @@ class Runtime:
         if self._commands is not None:
             with contextlib.suppress(Exception):
                 self._commands.put_nowait(Shutdown())
-        if self._ad.get("control") is not None:
+        control = self._relay.control()
+        if control is not None:
             with contextlib.suppress(Exception):
-                self._ad["control"].put_nowait(Shutdown())
+                control.put_nowait(Shutdown())
         for info in (self.controller, self.adaptation):
             p = info.process
             if p is not None:
-                p.join(5.0)
-                _end_process(p)
+                p.stop(None, 5.0)
         for t in self._threads:
             t.join(2.0)
         if self._canary is not None:
@@ -437,32 +426,31 @@ class Runtime:
         ctx = self.ctx
         commands, events, telemetry = ctx.Queue(maxsize=8), ctx.Queue(), ctx.Queue(maxsize=200)
         if self.controller.process is not None:  # a replacement: fresh adaptation queues too
-            self._jobs, self._results = ctx.Queue(maxsize=8), ctx.Queue(maxsize=64)
-        beat = ctx.RawValue("d", 0.0)
+            self._relay.renew()
+        beat = Heartbeat(ctx)
         tick = ctx.RawValue("d", 0.0)
         t0 = time.monotonic()
-        proc = ctx.Process(  # type: ignore[attr-defined]
-            target=_controller_main,
-            args=(
+        proc = WorkerProcess(
+            ctx,
+            _controller_main,
+            (
                 self.cfg,
                 commands,
                 events,
-                self._jobs,
-                self._results,
+                self._relay.jobs,
+                self._relay.results,
                 telemetry,
                 self._stop,
                 self._estop,
                 os.getpid(),
-                beat,
+                beat.value,
                 tick,
             ),
-            name="hipexo-controller",
-            daemon=True,
-        )
-        proc.start()
+            "hipexo-controller",
+        ).start()
         self._wait_ready(events, proc, "controller")
         self.load_ms["controller"] = round((time.monotonic() - t0) * 1e3, 1)
-        self._commands, self._events, self._telemetry_q = commands, events, telemetry
+        self._commands, self._events, self._telemetry.source = commands, events, telemetry
         with self._lock:
             self.controller.beat, self.controller.tick = beat, tick
             self.controller.silent_since = None
@@ -473,19 +461,18 @@ class Runtime:
         control, jobs = ctx.Queue(maxsize=8), ctx.Queue(maxsize=8)
         results, replies = ctx.Queue(maxsize=64), ctx.Queue(maxsize=8)
         t0 = time.monotonic()
-        proc = ctx.Process(  # type: ignore[attr-defined]
-            target=_adaptation_main,
-            args=(self.cfg, control, jobs, results, replies, os.getpid()),
-            name="hipexo-adaptation",
-            daemon=True,
-        )
-        proc.start()
+        proc = WorkerProcess(
+            ctx,
+            _adaptation_main,
+            (self.cfg, control, jobs, results, replies, os.getpid()),
+            "hipexo-adaptation",
+        ).start()
         self._wait_ready(replies, proc, "adaptation")
         self.load_ms["adaptation"] = round((time.monotonic() - t0) * 1e3, 1)
         if snapshots is not None:
             control.put(ResetAdaptation(method, snapshots))
+        self._relay.attach(control, jobs, results, replies)
         with self._lock:
-            self._ad = {"control": control, "jobs": jobs, "results": results, "replies": replies}
             self.adaptation.process = proc
 
     @property
@@ -493,36 +480,39 @@ class Runtime:
         """Whether :meth:`close` has been called (an open in progress then gives up)."""
         return self._closing.is_set()
 
-    def _wait_ready(self, q: Any, proc: Any, name: str) -> None:
-        deadline = time.monotonic() + READY_TIMEOUT_S
-        while time.monotonic() < deadline:
-            if self._closing.is_set():
-                _end_process(proc)
-                raise StartFailed(f"the runtime closed while the {name} process was loading")
-            try:
-                msg = q.get(timeout=0.2)
-            except queue.Empty:
-                if not proc.is_alive():
-                    raise StartFailed(
-                        f"the {name} process exited ({proc.exitcode}) while loading"
-                    ) from None
-                continue
-            if isinstance(msg, Ready):
-                return
-            if isinstance(msg, WorkerError):
-                raise StartFailed(msg.message)
-        raise StartFailed(f"the {name} process was not ready within {READY_TIMEOUT_S:.0f} s")
+    def _wait_ready(self, q: Any, proc: WorkerProcess, name: str) -> None:
+        try:
+            msg = proc.wait_for(
+                q,
+                READY_TIMEOUT_S,
+                0.2,
+                accept=lambda m: isinstance(m, Ready | WorkerError),
+                cancelled=self._closing.is_set,
+            )
+        except NotReady as exc:
+            if exc.cause == "cancelled":
+                proc.end()
+                raise StartFailed(
+                    f"the runtime closed while the {name} process was loading"
+                ) from None
+            if exc.cause == "exited":
+                raise StartFailed(
+                    f"the {name} process exited ({exc.exitcode}) while loading"
+                ) from None
+            raise StartFailed(
+                f"the {name} process was not ready within {READY_TIMEOUT_S:.0f} s"
+            ) from None
+        if isinstance(msg, WorkerError):
+            raise StartFailed(msg.message)
 
     # --- queries ------------------------------------------------------------------------
     @property
     def phase(self) -> RuntimePhase:
-        if self._phase is RuntimePhase.IDLE and not self.device.status().available:
-            return RuntimePhase.UNAVAILABLE
-        return self._phase
+        return self._phases.current(self.device.status().available)
 
     @property
     def estop_latched(self) -> bool:
-        return self._estop_latched
+        return self._phases.estop_latched
 
     @property
     def estop_flag(self) -> SharedFlag:
@@ -532,16 +522,16 @@ class Runtime:
 
     @property
     def trial_id(self) -> int | None:
-        trial = self._trial
+        trial = self._phases.trial
         return trial.plan.trial_id if trial is not None else None
 
     @property
     def plan(self) -> TrialPlan | None:
-        trial = self._trial
+        trial = self._phases.trial
         return trial.plan if trial is not None else None
 
     def elapsed_s(self) -> float | None:
-        trial = self._trial
+        trial = self._phases.trial
         if trial is None or trial.started_at is None:
             return None
         return time.monotonic() - trial.started_at
@@ -563,20 +553,11 @@ class Runtime:
     # --- commands -----------------------------------------------------------------------
     def reserve(self) -> None:
         """Claim the exoskeleton for a trial about to start; refuses at once if not free."""
-        with self._lock:
-            if self._estop_latched:
-                raise EStopLatched("the E-STOP is latched; clear it before starting a trial")
-            if self._phase is not RuntimePhase.IDLE:
-                running = self._trial.plan.trial_id if self._trial else None
-                what = f"trial {running} is {self._phase.value}" if running else "a trial"
-                raise RuntimeBusy(f"{what}; stop it before starting another")
-            self._phase = RuntimePhase.STARTING
+        self._phases.reserve()
 
     def release(self) -> None:
         """Give back a reservation that did not lead to a start."""
-        with self._lock:
-            if self._phase is RuntimePhase.STARTING and self._trial is None:
-                self._phase = RuntimePhase.IDLE
+        self._phases.release()
 
     def start(
         self,
@@ -593,12 +574,9 @@ class Runtime:
         """
         entered = time.monotonic()
         requested_at = entered if requested_at is None else requested_at
-        with self._lock:
-            if self._phase is not RuntimePhase.STARTING or self._trial is not None:
-                raise RuntimeBusy("reserve the runtime before starting a trial")
-            trial = _Trial(plan, requested_at, snapshots)
-            self._trial = trial
-            self._trial_canary = CanaryMonitor() if self._canary is not None else None
+        trial = _Trial(plan, requested_at, snapshots)
+        self._phases.begin(trial)
+        self._trial_canary = CanaryMonitor() if self._canary is not None else None
         try:
             if self._estop.is_set():
                 return self._finish_without_start(trial, TrialState.ABORTED, "e-stop")
@@ -612,7 +590,7 @@ class Runtime:
                 raise StartFailed(str(exc)) from None
             trial.prepare_ms = round((time.monotonic() - t_prep) * 1e3, 1)
             self._stop.clear()
-            _drain(self._results)
+            _drain(self._relay.results)
             try:
                 self._commands.put(
                     StartTrial(self._with_connection(plan, trial), requested_at), timeout=1.0
@@ -651,11 +629,10 @@ class Runtime:
             raise StartFailed("the controller process is not running")
 
     def _reset_adaptation(self, method: str, snapshots: tuple[bytes, bytes] | None) -> None:
-        with self._lock:
-            control = self._ad.get("control")
+        control = self._relay.control()
         if control is None:
             return
-        _drain(self._jobs)
+        _drain(self._relay.jobs)
         try:
             control.put(ResetAdaptation(method, snapshots), timeout=1.0)
         except queue.Full:
@@ -671,10 +648,7 @@ class Runtime:
             log.error("controller did not end an abandoned trial")
         with contextlib.suppress(Exception):
             self.device.finish()
-        with self._lock:
-            if self._trial is trial:
-                self._trial = None
-                self._phase = RuntimePhase.IDLE
+        self._phases.ended(trial)
 
     def _finish_without_start(self, trial: _Trial, state: TrialState, why: str) -> TrialResult:
         with self._end_lock:
@@ -696,14 +670,7 @@ class Runtime:
 
         Always answers with a result: a controller that has not ended the trial within
         ``timeout_s`` is killed and the trial ends ``faulted`` (``controller_hung``)."""
-        with self._lock:
-            trial = self._trial
-            if trial is None or self._phase is not RuntimePhase.RUNNING:
-                phase = self._phase.value
-                raise NotRunning(f"no trial is running (the runtime is {phase})")
-            if trial.ending is None:
-                trial.ending = "stop"
-            self._phase = RuntimePhase.STOPPING
+        trial = self._phases.stopping()
         self._stop.set()
         if not trial.ended.wait(timeout_s):
             log.error("trial %s did not end within %.0f s of stop", trial.plan.trial_id, timeout_s)
@@ -722,10 +689,9 @@ class Runtime:
     def estop(self) -> int | None:
         """Zero torque now, latch; the trial (if any) ends ``aborted``. Never blocks."""
         self._estop.set()
-        self._estop_latched = True
-        self._estop_at = time.time()
+        self._phases.latch_estop()
         with self._end_lock:
-            trial = self._trial
+            trial = self._phases.trial
             if trial is None or trial.decided:
                 return None  # nothing runs (or its end was recorded just before)
             trial.ending = "estop"
@@ -733,19 +699,14 @@ class Runtime:
 
     def clear_estop(self) -> None:
         """Release the latch; refused while a trial is still ending."""
-        with self._lock:
-            if self._trial is not None:
-                raise RuntimeBusy("the trial is still ending; clear the E-STOP once it has ended")
-            self._estop.clear()
-            self._estop_latched = False
-            self._estop_at = None
+        self._phases.clear_estop(self._estop)
 
     def estop_since(self) -> float | None:
-        return self._estop_at
+        return self._phases.estop_at
 
     def wait(self, timeout_s: float | None = None) -> TrialResult | None:
         """Wait for the current trial to end by itself (its duration, a fault)."""
-        trial = self._trial
+        trial = self._phases.trial
         if trial is None:
             return self.last_result
         trial.ended.wait(timeout_s)
@@ -786,17 +747,15 @@ class Runtime:
             self.release()
 
     def snapshot(self, timeout_s: float = 5.0) -> SnapshotReply | None:
+        control = self._relay.control()
         with self._lock:
-            control = self._ad.get("control")
             proc = self.adaptation.process
         if control is None or proc is None or not proc.is_alive():
             return None
-        with contextlib.suppress(queue.Empty):
-            while True:
-                self._snapshot_replies.get_nowait()
+        self._relay.forget_replies()
         try:
             control.put(SnapshotRequest("requested"), timeout=1.0)
-            return self._snapshot_replies.get(timeout=timeout_s)
+            return self._relay.snapshot_replies.get(timeout=timeout_s)
         except (queue.Empty, queue.Full):
             log.error("the adaptation process did not answer a snapshot request")
             return None
@@ -805,22 +764,12 @@ class Runtime:
     def _watch_controller(self) -> None:
         """Events from the controller process: started, ended, errors."""
         while not self._closing.is_set():
-            events = self._events
-            try:
-                msg = events.get(timeout=0.1)
-            except queue.Empty:
-                continue
-            except (EOFError, OSError, ValueError):
-                time.sleep(0.05)
-                continue
-            trial = self._trial
+            msg = receive(self._events, 0.1)
+            trial = self._phases.trial
             if isinstance(msg, TrialStarted):
                 if trial is not None and trial.plan.trial_id == msg.trial_id:
                     trial.first_tick_ms = msg.first_tick_ms
-                    with self._lock:
-                        trial.started_at = time.monotonic()
-                        if self._phase is RuntimePhase.STARTING:
-                            self._phase = RuntimePhase.RUNNING
+                    self._phases.started(trial)
             elif isinstance(msg, TrialEnded):
                 if trial is not None and trial.plan.trial_id == msg.trial_id:
                     self._on_trial_ended(trial, msg)
@@ -888,15 +837,6 @@ class Runtime:
         for key in ("missed_explained", "missed_unexplained", "missed_unjudged"):
             loop[key] = judged.get(key)
 
-    def _pump_canary(self) -> None:
-        while not self._closing.wait(0.2):
-            canary, monitor = self._canary, self._trial_canary
-            if canary is None:
-                return
-            for item in canary.take():
-                if monitor is not None:
-                    monitor.add(item)
-
     def _device_report(self, trial: _Trial, summary: dict[str, Any]) -> dict[str, Any]:
         """The device's report of the trial, with its motor watchdog trips counted: as
         the simulated motors reported them, or, where a device cannot say (a real bus),
@@ -949,10 +889,7 @@ class Runtime:
         except Exception:
             log.exception("storing trial %s failed", result.trial_id)
         finally:
-            with self._lock:
-                if self._trial is trial:
-                    self._trial = None
-                    self._phase = RuntimePhase.IDLE
+            self._phases.ended(trial)
             trial.ended.set()
 
     def _force_end(self, trial: _Trial, fault: str) -> TrialResult:
@@ -976,15 +913,15 @@ class Runtime:
         self._complete(trial, result)
         return trial.result or result
 
-    def _kill_hung(self, proc: Any, why: str) -> None:
+    def _kill_hung(self, proc: WorkerProcess, why: str) -> None:
         """A controller that does not answer: the trial it runs ends ``controller_hung``
         (decided by the supervising thread when it sees the process gone)."""
-        trial = self._trial
+        trial = self._phases.trial
         if trial is not None and not trial.ended.is_set() and trial.hung is None:
             trial.hung = why
         self.faults.append((time.time(), f"controller_hung: {why}; killed and replaced"))
         log.error("controller process %s hung (%s): killing it", proc.pid, why)
-        _end_process(proc)
+        proc.end()
 
     def _supervise(self) -> None:
         """Process liveness: replace a dead controller or adaptation process."""
@@ -994,7 +931,7 @@ class Runtime:
             if ctrl is not None and not ctrl.is_alive() and not self._closing.is_set():
                 code = ctrl.exitcode
                 self.controller.restarts += 1
-                trial = self._trial
+                trial = self._phases.trial
                 hung = trial.hung if trial is not None else None
                 if hung is None:  # a hung one was announced when it was killed
                     self.faults.append((time.time(), f"controller process exited ({code})"))
@@ -1025,7 +962,7 @@ class Runtime:
             ):
                 self.adaptation.restarts += 1
                 self.faults.append((time.time(), f"adaptation process exited ({ad.exitcode})"))
-                trial = self._trial
+                trial = self._phases.trial
                 snaps = trial.latest_snapshot or trial.snapshots if trial is not None else None
                 method = trial.plan.spec.method if trial is not None else "manifold_replay"
                 try:
@@ -1033,7 +970,7 @@ class Runtime:
                 except Exception:
                     log.exception("could not restart the adaptation process")
                     time.sleep(1.0)
-            trial = self._trial
+            trial = self._phases.trial
             if (
                 trial is not None
                 and trial.started_at is not None
@@ -1041,8 +978,7 @@ class Runtime:
                 and time.monotonic() - last_snap > SNAPSHOT_EVERY_S
             ):
                 last_snap = time.monotonic()
-                with self._lock:
-                    control = self._ad.get("control")
+                control = self._relay.control()
                 if control is not None:
                     with contextlib.suppress(queue.Full):
                         control.put_nowait(SnapshotRequest("periodic"))
@@ -1062,7 +998,7 @@ class Runtime:
                 judge_from = now + 3 * SUPERVISE_PERIOD_S
             last = now
             n += 1
-            trial = self._trial
+            trial = self._phases.trial
             if trial is not None and n % 5 == 0 and trial.started_at is not None:
                 with contextlib.suppress(Exception):
                     self._poll_trips(trial)
@@ -1071,7 +1007,7 @@ class Runtime:
                 proc, beat = info.process, info.beat
             if proc is None or beat is None or now < judge_from or not proc.is_alive():
                 continue
-            silent_s = now - beat.value
+            silent_s = beat.silent_s(now)
             if silent_s > SILENT_AFTER_S:
                 if info.silent_since is None:
                     info.silent_since = now - silent_s
@@ -1086,94 +1022,12 @@ class Runtime:
                 why = f"the controller process did not answer for {silent_s * 1e3:.0f} ms"
                 self._kill_hung(proc, why)
 
-    def _relay_jobs(self) -> None:
-        """Controller -> adaptation, woken by data (no polling interval)."""
-        while not self._closing.is_set():
-            try:
-                job = self._jobs.get(timeout=0.2)
-            except queue.Empty:
-                continue
-            except (EOFError, OSError, ValueError):
-                return
-            if not isinstance(job, AdaptationJob):
-                continue
-            with self._lock:
-                target = self._ad.get("jobs")
-            if target is not None:
-                with contextlib.suppress(queue.Full):
-                    target.put_nowait(job)  # dropped if adaptation is behind or restarting
+    def _on_snapshot(self, reply: SnapshotReply) -> None:
+        """The adaptation state's latest snapshot: what a restarted adaptation resumes
+        from."""
+        trial = self._phases.trial
+        if trial is not None:
+            trial.latest_snapshot = reply.blobs
 
-    def _relay_results(self) -> None:
-        """Adaptation -> controller (and snapshot replies to whoever asked)."""
-        while not self._closing.is_set():
-            with self._lock:
-                results, replies = self._ad.get("results"), self._ad.get("replies")
-            if results is None:
-                time.sleep(0.05)
-                continue
-            try:
-                msg = results.get(timeout=0.1)
-            except queue.Empty:
-                msg = None
-            except (EOFError, OSError, ValueError):
-                time.sleep(0.05)
-                continue
-            if isinstance(msg, HeadUpdate):
-                with contextlib.suppress(queue.Full):
-                    self._results.put_nowait(msg)
-            if replies is None:
-                continue
-            with contextlib.suppress(queue.Empty, EOFError, OSError, ValueError):
-                while True:
-                    reply = replies.get_nowait()
-                    if isinstance(reply, SnapshotReply):
-                        trial = self._trial
-                        if trial is not None:
-                            trial.latest_snapshot = reply.blobs
-                        self._snapshot_replies.put(reply)
-
-    def _note_stalls(self, trial: _Trial, batch: TelemetryBatch) -> None:
-        """A gap in the controller's commands (seen in its loop health): raised in
-        :attr:`faults` when it happens (at most once per :data:`TRIP_BANNER_EVERY_S`)."""
-        n = batch.loop.stalls
-        if n <= trial.loop_stalls_seen:
-            return
-        trial.loop_stalls_seen = n
-        now = time.monotonic()
-        if now - trial.stall_banner_at < TRIP_BANNER_EVERY_S:
-            return
-        trial.stall_banner_at = now
-        self.faults.append(
-            (
-                time.time(),
-                f"the controller's commands stopped during trial {trial.plan.trial_id} "
-                f"({n} gap(s), longest {batch.loop.longest_stall_ms:.0f} ms): the motors' "
-                "watchdog zeroed torque, which faded in again from zero",
-            )
-        )
-
-    def _pump_telemetry(self) -> None:
-        while not self._closing.is_set():
-            q = self._telemetry_q
-            if q is None:
-                time.sleep(0.05)
-                continue
-            try:
-                batch = q.get(timeout=0.1)
-            except queue.Empty:
-                continue
-            except (EOFError, OSError, ValueError):
-                time.sleep(0.05)
-                continue
-            if not isinstance(batch, TelemetryBatch):
-                continue
-            trial = self._trial
-            if trial is None or trial.plan.trial_id != batch.trial_id:
-                continue  # a batch of a trial that has ended
-            self._note_stalls(trial, batch)
-            self.telemetry.append(batch)
-            if self.on_telemetry is not None:
-                try:
-                    self.on_telemetry(batch)
-                except Exception:
-                    log.exception("telemetry consumer failed")
+    def _canary_now(self) -> tuple[CanaryProcess | None, CanaryMonitor | None]:
+        return self._canary, self._trial_canary
