@@ -28,6 +28,7 @@ from typing import Any
 from controller.adaptation import SideAdapter
 from controller.config import Config
 from controller.devices import DeviceLink
+from controller.faults import RuntimeFault
 from controller.messages import TelemetryBatch, TrialPlan, TrialStarted
 from controller.runtime import (
     EStopLatched,
@@ -54,7 +55,7 @@ __all__ = [
 ]
 
 
-class CountingDeque(deque[tuple[float, str]]):
+class CountingDeque(deque[RuntimeFault]):
     """A bounded deque that counts every append: entries are numbered by sequence."""
 
     def __init__(self, items: Any = (), maxlen: int | None = None) -> None:
@@ -62,12 +63,12 @@ class CountingDeque(deque[tuple[float, str]]):
         self.appended = len(self)
         self._count_lock = threading.Lock()
 
-    def append(self, item: tuple[float, str]) -> None:
+    def append(self, item: RuntimeFault) -> None:
         with self._count_lock:
             super().append(item)
             self.appended += 1
 
-    def snapshot(self) -> tuple[list[tuple[float, str]], int]:
+    def snapshot(self) -> tuple[list[RuntimeFault], int]:
         """The entries and the number appended so far, taken together."""
         with self._count_lock:
             return list(self), self.appended
@@ -106,7 +107,7 @@ class Supervisor:
         self.runtime = Runtime(
             cfg, device=device, on_ended=self._ended, on_telemetry=self._on_telemetry
         )
-        # The runtime's faults are a bounded ring of (wall time, text): counted as they are
+        # The runtime's faults are a bounded ring of typed faults: counted as they are
         # appended, so new ones are told by sequence, never by a clock that can step back.
         self.runtime.faults = CountingDeque(self.runtime.faults, maxlen=self.runtime.faults.maxlen)
         self._seen_runtime_faults = 0
@@ -327,9 +328,9 @@ class Supervisor:
         entries, total = ring.snapshot()
         new = min(total - self._seen_runtime_faults, len(entries))
         self._seen_runtime_faults = total
-        for _at, message in entries[len(entries) - new :] if new > 0 else []:
-            if not message.startswith("trial "):  # trial faults come through _ended
-                self._add_fault(message)
+        for fault in entries[len(entries) - new :] if new > 0 else []:
+            if not fault.with_its_trial:  # a trial's own fault comes through _ended
+                self._add_fault(fault.message)
 
     def shutdown(self) -> None:
         """End any running trial safely (server shutdown); within seconds in every phase,

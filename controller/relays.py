@@ -29,6 +29,7 @@ from multiprocessing.context import BaseContext
 from typing import Any, Protocol
 
 from controller.canary import CanaryMonitor, CanaryProcess
+from controller.faults import FaultKind, RuntimeFault
 from controller.messages import AdaptationJob, HeadUpdate, SnapshotReply, TelemetryBatch
 
 log = logging.getLogger(__name__)
@@ -151,7 +152,7 @@ class TelemetryRelay:
         closing: threading.Event,
         current_trial: Callable[[], _StallTrial | None],
         history: deque[TelemetryBatch],
-        faults: deque[tuple[float, str]],
+        faults: deque[RuntimeFault],
         consumer: Callable[[TelemetryBatch], None] | None,
     ) -> None:
         self._closing, self._current_trial = closing, current_trial
@@ -171,11 +172,12 @@ class TelemetryRelay:
             return
         trial.stall_banner_at = now
         self.faults.append(
-            (
-                time.time(),
+            RuntimeFault(
+                FaultKind.COMMAND_GAP,
                 f"the controller's commands stopped during trial {trial.plan.trial_id} "
                 f"({n} gap(s), longest {batch.loop.longest_stall_ms:.0f} ms): the motors' "
                 "watchdog zeroed torque, which faded in again from zero",
+                trial.plan.trial_id,
             )
         )
 

@@ -74,6 +74,7 @@ from controller.devices import (
     describe_bus,
     make_device,
 )
+from controller.faults import FaultKind, RuntimeFault
 from controller.messages import (
     Ready,
     ResetAdaptation,
@@ -332,7 +333,7 @@ class Runtime:
         self.adaptation = _Proc("adaptation")
         self._threads: list[threading.Thread] = []
         self.telemetry: deque[TelemetryBatch] = deque(maxlen=600)
-        self.faults: deque[tuple[float, str]] = deque(maxlen=50)
+        self.faults: deque[RuntimeFault] = deque(maxlen=50)
         self.last_result: TrialResult | None = None
         self.load_ms: dict[str, float] = {}
         ctx_ = self.ctx
@@ -818,7 +819,13 @@ class Runtime:
         if state is TrialState.ABORTED:
             fault = "e-stop"
         if state is TrialState.FAULTED and fault:
-            self.faults.append((time.time(), f"trial {trial.plan.trial_id}: {fault}"))
+            self.faults.append(
+                RuntimeFault(
+                    FaultKind.TRIAL_FAULTED,
+                    f"trial {trial.plan.trial_id}: {fault}",
+                    trial.plan.trial_id,
+                )
+            )
         result = TrialResult(trial.plan.trial_id, state, summary, recording, snapshots, bins, fault)
         self._complete(trial, result)
 
@@ -868,12 +875,13 @@ class Runtime:
             trial.trip_banner_at = now
             last = new[-1]
             self.faults.append(
-                (
-                    time.time(),
+                RuntimeFault(
+                    FaultKind.MOTOR_WATCHDOG,
                     f"motor watchdog tripped during trial {trial.plan.trial_id} "
                     f"({trial.watchdog_trips} so far; {last.get('side', 'a')} motor, "
                     f"{float(last.get('since_last_command_ms', math.nan)):.0f} ms without a "
                     "command): its torque went to zero",
+                    trial.plan.trial_id,
                 )
             )
 
@@ -919,7 +927,13 @@ class Runtime:
         trial = self._phases.trial
         if trial is not None and not trial.ended.is_set() and trial.hung is None:
             trial.hung = why
-        self.faults.append((time.time(), f"controller_hung: {why}; killed and replaced"))
+        self.faults.append(
+            RuntimeFault(
+                FaultKind.CONTROLLER_HUNG,
+                f"controller_hung: {why}; killed and replaced",
+                trial.plan.trial_id if trial is not None else None,
+            )
+        )
         log.error("controller process %s hung (%s): killing it", proc.pid, why)
         proc.end()
 
@@ -934,7 +948,13 @@ class Runtime:
                 trial = self._phases.trial
                 hung = trial.hung if trial is not None else None
                 if hung is None:  # a hung one was announced when it was killed
-                    self.faults.append((time.time(), f"controller process exited ({code})"))
+                    self.faults.append(
+                        RuntimeFault(
+                            FaultKind.CONTROLLER_EXITED,
+                            f"controller process exited ({code})",
+                            trial.plan.trial_id if trial is not None else None,
+                        )
+                    )
                 if trial is not None and not trial.ended.is_set():
                     fault = (
                         f"controller_hung: {hung}; killed"
@@ -961,8 +981,14 @@ class Runtime:
                 and not self._closing.is_set()
             ):
                 self.adaptation.restarts += 1
-                self.faults.append((time.time(), f"adaptation process exited ({ad.exitcode})"))
                 trial = self._phases.trial
+                self.faults.append(
+                    RuntimeFault(
+                        FaultKind.ADAPTATION_EXITED,
+                        f"adaptation process exited ({ad.exitcode})",
+                        trial.plan.trial_id if trial is not None else None,
+                    )
+                )
                 snaps = trial.latest_snapshot or trial.snapshots if trial is not None else None
                 method = trial.plan.spec.method if trial is not None else "manifold_replay"
                 try:

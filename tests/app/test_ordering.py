@@ -23,6 +23,7 @@ from app.db.migrate import upgrade
 from app.supervisor import CountingDeque, Supervisor
 from controller.adaptation import SideAdapter
 from controller.config import AdaptationConfig
+from controller.faults import FaultKind, RuntimeFault
 
 
 def _blob(seed: int) -> bytes:
@@ -73,15 +74,17 @@ def test_runtime_faults_are_shown_by_sequence_even_when_the_clock_steps_back() -
     sup._faults = deque(maxlen=50)
     sup._fault_ids = itertools.count(1)
     sup._seen_runtime_faults = 0
-    ring.append((1000.0, "controller process exited (-9)"))
+    exited, adaptation = FaultKind.CONTROLLER_EXITED, FaultKind.ADAPTATION_EXITED
+    ring.append(RuntimeFault(exited, "controller process exited (-9)", at=1000.0))
     sup._collect_runtime_faults()
     # The clock is stepped back: the next fault carries an earlier time.
-    ring.append((400.0, "adaptation process exited (-9)"))
-    ring.append((400.0, "trial 3: bus lost"))  # trial faults come another way
+    ring.append(RuntimeFault(adaptation, "adaptation process exited (-9)", at=400.0))
+    # A trial's own fault comes with its result (routed by its kind, not its text).
+    ring.append(RuntimeFault(FaultKind.TRIAL_FAULTED, "controller process exited", 3, at=400.0))
     sup._collect_runtime_faults()
     # More than the ring holds between two looks: the newest ones are shown.
     for n in range(5):
-        ring.append((10.0 - n, f"controller process exited ({n})"))
+        ring.append(RuntimeFault(exited, f"controller process exited ({n})", at=10.0 - n))
     sup._collect_runtime_faults()
     shown = [f.message for f in sup._faults]
     assert shown == [
