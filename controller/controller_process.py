@@ -57,6 +57,7 @@ from controller.messages import (
 )
 from controller.recording import Recorder, RecordingError, RecordingStats, trial_metadata
 from controller.safety import torque_limit_nm
+from controller.summary import TrialSummary
 from controller.torque import TorqueProfiles
 from controller.workers import parent_alive
 
@@ -200,7 +201,7 @@ def run_plan(
     tick_clock: Any | None = None,
     *,
     keeper: BusKeeper | None = None,
-) -> dict[str, Any]:
+) -> TrialSummary:
     """One trial on this process's warm models; the summary. ``keeper``: the bus kept
     between trials (None: open and close the bus for this trial)."""
     plan = cmd.plan
@@ -373,7 +374,7 @@ def run_guarded(
     *,
     estop_exo: Callable[[], None],
     after_stop: Callable[[], None],
-) -> dict[str, Any]:
+) -> TrialSummary:
     """``loop.run`` under the runaway guard (controller/realtime.py): a loop that has not
     slept for ``limit_s`` gets zero torque latched, loses the real-time policy and ends
     with the fault ``runaway``. Call it inside :func:`frozen_heap`."""

@@ -53,6 +53,7 @@ from controller.messages import (
 from controller.safety import InputGuard, InputLimits, InputStatus, TorqueGuard
 from controller.spec import TrialSpec
 from controller.stats import LabelPhaseError, LoopStats
+from controller.summary import TrialSummary
 from controller.torque import TorqueProfiles
 from controller.workers import parent_alive
 
@@ -670,7 +671,7 @@ class ControlLoop:
         )
 
     # --- the timed loop -----------------------------------------------------------------
-    def run(self, shutdown: Any, after_stop: Callable[[], None] | None = None) -> dict[str, Any]:
+    def run(self, shutdown: Any, after_stop: Callable[[], None] | None = None) -> TrialSummary:
         """Run for the trial's duration (or until ``shutdown`` is set); return the summary.
 
         ``after_stop`` runs as soon as the torque is at zero (e.g. taking the motors out of
@@ -800,7 +801,7 @@ class ControlLoop:
             "updates": self.updates,
         }
 
-    def summary(self) -> dict[str, Any]:
+    def summary(self) -> TrialSummary:
         st = self.stats.summary()
         label = self.label_error.summary()
         return {

@@ -30,6 +30,7 @@ from numpy.typing import NDArray
 if TYPE_CHECKING:
     from controller.config import CanConfig
     from controller.spec import TrialSpec
+    from controller.summary import TrialSummary
 
 FloatArray = NDArray[np.float64]
 SIDES: Final = ("left", "right")
@@ -291,7 +292,7 @@ class TrialStarted:
 @dataclass(frozen=True)
 class TrialEnded:
     trial_id: int
-    summary: dict[str, Any]
+    summary: TrialSummary
     fault: str | None = None
 
 

@@ -99,6 +99,7 @@ from controller.relays import (
     relay_canary,
 )
 from controller.spec import TrialSpec
+from controller.summary import TrialSummary
 from controller.tasks import Task
 from controller.trial_phases import (
     EStopLatched,
@@ -155,7 +156,7 @@ class TrialResult:
 
     trial_id: int
     state: TrialState
-    summary: dict[str, Any]
+    summary: TrialSummary
     recording: Path | None
     snapshots: tuple[bytes, bytes] | None
     bins: tuple[int, int]
@@ -787,7 +788,7 @@ class Runtime:
             if trial.finishing:
                 return  # another thread is ending it already
             trial.finishing = True
-        summary = dict(msg.summary)
+        summary = msg.summary.copy()
         snap = (
             self.snapshot(timeout_s=3.0) if trial.plan.spec.adapt and self.with_adaptation else None
         )
@@ -829,7 +830,7 @@ class Runtime:
         result = TrialResult(trial.plan.trial_id, state, summary, recording, snapshots, bins, fault)
         self._complete(trial, result)
 
-    def _judge_misses(self, summary: dict[str, Any]) -> None:
+    def _judge_misses(self, summary: TrialSummary) -> None:
         """The loop's missed deadlines against the canary in the same seconds: a miss at a
         tick where the canary (a bare 100 Hz loop) was on time is the loop's own."""
         loop = summary.get("loop")
@@ -841,10 +842,11 @@ class Runtime:
         judged = monitor.judge(loop.get("missed_deadline_s") or [])
         loop["canary"] = {**judged["canary"], "lateness_hist": monitor.lateness_ms.to_dict()}
         loop["canary"]["scheduling"] = observed_scheduling(self._canary.pid)
-        for key in ("missed_explained", "missed_unexplained", "missed_unjudged"):
-            loop[key] = judged.get(key)
+        loop["missed_explained"] = judged.get("missed_explained")
+        loop["missed_unexplained"] = judged.get("missed_unexplained")
+        loop["missed_unjudged"] = judged.get("missed_unjudged")
 
-    def _device_report(self, trial: _Trial, summary: dict[str, Any]) -> dict[str, Any]:
+    def _device_report(self, trial: _Trial, summary: TrialSummary) -> dict[str, Any]:
         """The device's report of the trial, with its motor watchdog trips counted: as
         the simulated motors reported them, or, where a device cannot say (a real bus),
         inferred from the loop's gaps longer than the watchdog (both motors trip)."""

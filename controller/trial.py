@@ -15,13 +15,13 @@ import time
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 from controller.config import Config
 from controller.controller_process import rss_mb
 from controller.messages import TrialPlan, TrialStarted
 from controller.runtime import Runtime, TrialResult
 from controller.spec import TrialSpec
+from controller.summary import TrialSummary
 
 
 @dataclass(frozen=True)
@@ -56,8 +56,8 @@ def summary_path(out: Path) -> Path:
     return out.with_name(out.name.removesuffix(".mcap") + ".summary.json")
 
 
-def _finish(runtime: Runtime, result: TrialResult, out: Path) -> dict[str, Any]:
-    summary = dict(result.summary)
+def _finish(runtime: Runtime, result: TrialResult, out: Path) -> TrialSummary:
+    summary = result.summary.copy()
     summary.setdefault("memory_mb", {})
     procs = runtime.processes()
     summary["memory_mb"]["adaptation"] = rss_mb(procs["adaptation"]["pid"])
@@ -70,7 +70,7 @@ def _finish(runtime: Runtime, result: TrialResult, out: Path) -> dict[str, Any]:
 
 def run_one(
     runtime: Runtime, req: HeadlessTrial, out: Path, trial_id: int, stop: threading.Event
-) -> dict[str, Any]:
+) -> TrialSummary:
     """One trial on an open runtime, to its end (duration, fault, or ``stop``)."""
     runtime.reserve()
     requested = time.monotonic()
@@ -97,7 +97,7 @@ def run_one(
 
 def run_trials(
     cfg: Config, trials: Iterable[tuple[HeadlessTrial, Path]], stop: threading.Event | None = None
-) -> Iterator[dict[str, Any]]:
+) -> Iterator[TrialSummary]:
     """Trials back to back on one warm runtime; yields each summary."""
     stop = stop or threading.Event()
     with Runtime(cfg) as runtime:
@@ -112,7 +112,7 @@ def run_trials(
 
 def run_trial(
     cfg: Config, req: HeadlessTrial, out: Path, shutdown: threading.Event | None = None
-) -> dict[str, Any]:
+) -> TrialSummary:
     """``hipexo trial``: one trial on a runtime of its own."""
     stop = shutdown or threading.Event()
     try:

@@ -25,7 +25,7 @@ import math
 import os
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -189,7 +189,7 @@ class OutcomeStore:
         trial_id: int,
         state: TrialState,
         fault: str | None,
-        summary: dict[str, Any],
+        summary: Mapping[str, Any],
         snapshots: tuple[bytes, bytes] | None,
         bins: tuple[int, int],
     ) -> bool:
