@@ -59,6 +59,7 @@ from controller.gait_events import (
 )
 from controller.manifold import GaitManifold, cycles_of
 from controller.protocol import PAIR_NAMES, Protocol, TrialSpec, Zeroing, pair_name
+from controller.schedule import AdaptationSchedule, Due
 from controller.sim import gait
 from controller.torque import TorqueProfiles
 
@@ -195,22 +196,12 @@ def stream_side(
     if not adapt:
         return adapter.predict_phase(feats)
     est = np.full(n, np.nan)
-    every = cfg.adaptation.trigger_every_heel_strikes
-    ncyc = cfg.adaptation.cycles_per_update
-    hs = rec.heel_strike_indices(side) if heel_strikes is None else heel_strikes
-    lab = hs if label_strikes is None else np.asarray(label_strikes, dtype=np.int64)
-    if len(lab) != len(hs):
-        raise ValueError("label_strikes must have one entry per heel strike")
-    keep = hs >= start
-    hs, lab = hs[keep], lab[keep]
     t_prev = 0
-    for j in range(every - 1, len(hs), every):
-        if j < ncyc:
+    for due in scheduled_updates(cfg, rec, side, start, heel_strikes, label_strikes):
+        if not due.fits(rf):
             continue
-        bounds = lab[j - ncyc : j + 1]
-        if bounds[0] - (rf - 1) < 0 or np.any(np.diff(bounds) <= 0):
-            continue
-        apply_at = min(int(hs[j]) + delay_ticks, n)
+        bounds = np.asarray(due.labels, dtype=np.int64)
+        apply_at = min(due.tick + delay_ticks, n)
         est[t_prev:apply_at] = adapter.predict_phase(feats[t_prev:apply_at])
         a, c = int(bounds[0]), int(bounds[-1])
         sample = make_sample(
@@ -224,10 +215,38 @@ def stream_side(
         )
         result = adapter.update(sample)
         if on_update is not None:
-            on_update(int(hs[j]), result)
+            on_update(due.tick, result)
         t_prev = apply_at
     est[t_prev:] = adapter.predict_phase(feats[t_prev:])
     return est
+
+
+def scheduled_updates(
+    cfg: Config,
+    rec: gait.GaitRecording,
+    side: int,
+    start: int,
+    heel_strikes: NDArray[np.int64] | None = None,
+    label_strikes: NDArray[np.int64] | None = None,
+) -> list[Due]:
+    """The updates of one side of a trial, as the control loop's schedule emits them:
+    the heel strikes from sample ``start`` on (the recording's force-plate events, or
+    ``heel_strikes``) fed one by one to an :class:`AdaptationSchedule`, each labelled
+    at its ``label_strikes`` entry (default: itself). A retrospectively labelled heel
+    strike (kinematic) is fed at the tick its label is known, the tick the loop's
+    held update leaves."""
+    hs = rec.heel_strike_indices(side) if heel_strikes is None else heel_strikes
+    lab = hs if label_strikes is None else np.asarray(label_strikes, dtype=np.int64)
+    if len(lab) != len(hs):
+        raise ValueError("label_strikes must have one entry per heel strike")
+    keep = hs >= start
+    schedule = AdaptationSchedule.from_config(cfg.adaptation)
+    out = []
+    for tick, label in zip(hs[keep].tolist(), lab[keep].tolist(), strict=True):
+        due = schedule.heel_strike(int(tick), int(label))
+        if due is not None:
+            out.append(due)
+    return out
 
 
 def _seed_for(*parts: int) -> int:

@@ -29,7 +29,6 @@ import os
 import queue
 import sys
 import time
-from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -52,6 +51,7 @@ from controller.messages import (
     UpdateReport,
 )
 from controller.safety import InputGuard, InputLimits, InputStatus, TorqueGuard
+from controller.schedule import AdaptationSchedule
 from controller.stats import LabelPhaseError, LoopStats
 from controller.torque import TorqueProfiles
 
@@ -236,11 +236,9 @@ class ControlLoop:
         self._features = np.full(
             (2, self.history.capacity, self.estimators[0].model.channels), np.nan, dtype=np.float32
         )
-        self.strikes: list[deque[int]] = [deque(maxlen=4) for _ in SIDES]
-        # Per side: (tick all labels are known, detections, labels) of an update waiting
-        # for its last label's samples.
-        self._pending: list[tuple[int, list[int], list[int]] | None] = [None, None]
-        self.strike_count = [0, 0]
+        # Per side: which heel strike triggers an update, what it carries, when it leaves
+        # (the offline evaluation walks the same schedule).
+        self.schedule = [AdaptationSchedule.from_config(cfg.adaptation) for _ in SIDES]
         self.phase = [math.nan, math.nan]
         self.tick = 0
         # statistics
@@ -253,6 +251,11 @@ class ControlLoop:
         self.rejected_updates = 0
         self.dropped_jobs = 0
         self.fault: str | None = None
+
+    @property
+    def strike_count(self) -> list[int]:
+        """Heel strikes counted so far, per side."""
+        return [sched.count for sched in self.schedule]
 
     @property
     def log(self) -> list[str]:
@@ -376,29 +379,25 @@ class ControlLoop:
         return reading.heel_strikes
 
     def _on_heel_strike(self, side: int, now_s: float) -> None:
-        self.strikes[side].append(self.tick)
-        self.strike_count[side] += 1
-        if self.spec.label_offset_fraction is None and len(self.strikes[side]) >= 2:
+        schedule = self.schedule[side]
+        due = schedule.heel_strike(self.tick)
+        cycle = schedule.last_cycle()
+        if self.spec.label_offset_fraction is None and cycle is not None:
             # The heel strikes are the labels here (refined ones are scored when sent).
-            self.label_error.cycle(side, self.strikes[side][-2], self.tick, self.tick)
-        every = self.cfg.adaptation.trigger_every_heel_strikes
-        ncyc = self.cfg.adaptation.cycles_per_update
-        if not self.spec.adapt or self.adapt_jobs is None or self.strike_count[side] % every:
+            self.label_error.cycle(side, cycle[0], self.tick, self.tick)
+        if not self.spec.adapt or self.adapt_jobs is None or due is None:
             return
-        if len(self.strikes[side]) < ncyc + 1:
-            return
-        bounds = list(self.strikes[side])[-(ncyc + 1) :]
         if self.spec.label_offset_fraction is not None:
-            refined = self._refine_labels(side, bounds)
+            refined = self._refine_labels(side, list(due.detections))
             if refined is None:
                 self._log("info", f"{SIDES[side]}: skipped an update (labels not refined)")
                 return
             labels, ready = refined
             # Sent once its last label (and, fused, the other hip's samples it needs) has
             # passed; fused labels are computed again then, on those samples.
-            self._pending[side] = (ready, bounds, labels)
+            schedule.hold(due, labels, ready)
             return
-        self._send_job(side, bounds)
+        self._send_job(side, list(due.labels))
 
     def _refine_labels(self, side: int, detections: list[int]) -> tuple[list[int], int] | None:
         """Backward labels for kinematic heel strikes, timed non-causally over the
@@ -432,17 +431,17 @@ class ControlLoop:
 
     def _send_pending(self) -> None:
         for side in range(2):
-            pending = self._pending[side]
-            if pending is not None and self.tick >= pending[0]:
-                self._pending[side] = None
-                labels = pending[2]
-                if self.spec.label_contra_fusion is not None:
-                    final = self._refine_labels(side, pending[1])
-                    if final is None or final[1] > self.tick:
-                        self._log("info", f"{SIDES[side]}: skipped an update (labels not refined)")
-                        continue
-                    labels = final[0]
-                self._send_job(side, labels)
+            due = self.schedule[side].due(self.tick)
+            if due is None:
+                continue
+            labels = list(due.labels)
+            if self.spec.label_contra_fusion is not None:
+                final = self._refine_labels(side, list(due.detections))
+                if final is None or final[1] > self.tick:
+                    self._log("info", f"{SIDES[side]}: skipped an update (labels not refined)")
+                    continue
+                labels = final[0]
+            self._send_job(side, labels)
 
     def _send_job(self, side: int, bounds: list[int]) -> None:
         """The last cycles of ``side`` between heel-strike ticks ``bounds`` (with 1 s of
