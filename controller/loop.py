@@ -36,6 +36,7 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
+from controller import topics
 from controller.canary import DeadlineWaiter
 from controller.config import Config
 from controller.estimator.frozen import FrozenTCN
@@ -164,8 +165,8 @@ def fill_short_gaps(window: FloatArray, max_gap: int) -> FloatArray:
     return out
 
 
-def _bin_json(b: BinInfo) -> dict[str, Any]:
-    return {"key": list(b.key), "latent": list(b.latent), "rmse_pct": b.rmse_pct}
+def _replay_bin(b: BinInfo) -> topics.ReplayBin:
+    return topics.ReplayBin(key=list(b.key), latent=list(b.latent), rmse_pct=b.rmse_pct)
 
 
 class ControlLoop:
@@ -514,24 +515,25 @@ class ControlLoop:
                 current_latent=res.current_latent,
             )
         )
-        if self.recorder is None:
-            return
-        self.recorder.record(
-            "/adaptation/update",
-            {
-                "side": SIDES[side],
-                "latency_ms": latency,
-                "bins": res.bins,
-                "replayed": list(res.replayed),
-                "compute_ms": res.compute_ms,
-                "accepted": res.accepted,
-                "loss": res.loss,
-            },
+        self._emit(
+            topics.AdaptationUpdate(
+                side=SIDES[side],
+                latency_ms=latency,
+                bins=res.bins,
+                replayed=list(res.replayed),
+                compute_ms=res.compute_ms,
+                accepted=res.accepted,
+                loss=res.loss,
+            )
         )
-        self.recorder.record(
-            "/replay/bins",
-            {"side": SIDES[side], "bins": [_bin_json(b) for b in res.bin_table]},
+        self._emit(
+            topics.ReplayBins(side=SIDES[side], bins=[_replay_bin(b) for b in res.bin_table])
         )
+
+    def _emit(self, message: topics.Message, log_time_ns: int | None = None) -> None:
+        """Record ``message`` on its topic (its type declares the channel's schema)."""
+        if self.recorder is not None:
+            self.recorder.record(message.TOPIC, message.payload(), log_time_ns)
 
     def fault_from_outside(self, why: str) -> None:
         """Another thread (the runaway guard) ends the loop: torque latched at zero, the
@@ -547,8 +549,7 @@ class ControlLoop:
 
     def _log(self, level: str, message: str) -> None:
         self.stats.log.append(f"{level}: {message}")
-        if self.recorder is not None:
-            self.recorder.record("/log", {"level": level, "message": message})
+        self._emit(topics.Log(level=level, message=message))
 
     def _record(
         self,
@@ -565,40 +566,27 @@ class ControlLoop:
                 abs((self.phase[1] - truth[1] + 50.0) % 100.0 - 50.0),
             )
         self._telemetry(reading, cmd)
-        rec = self.recorder
-        if rec is None:
+        if self.recorder is None:
             return
-        rec.record(
-            "/hip/angles",
-            {"left_deg": reading.hip_deg[0], "right_deg": reading.hip_deg[1]},
-            sent_ns,
-        )
-        rec.record(
-            "/phase/estimate", {"left_pct": self.phase[0], "right_pct": self.phase[1]}, sent_ns
-        )
-        rec.record(
-            "/torque/command",
-            {
-                "left_nm": cmd[0],
-                "right_nm": cmd[1],
-                "left_applied_nm": reading.applied_torque_nm[0],
-                "right_applied_nm": reading.applied_torque_nm[1],
-            },
+        self._emit(topics.HipAngles(reading.hip_deg[0], reading.hip_deg[1]), sent_ns)
+        self._emit(topics.PhaseEstimate(self.phase[0], self.phase[1]), sent_ns)
+        self._emit(
+            topics.TorqueCommand(
+                cmd[0],
+                cmd[1],
+                left_applied_nm=reading.applied_torque_nm[0],
+                right_applied_nm=reading.applied_torque_nm[1],
+            ),
             sent_ns,
         )
         for s in range(2):
             if strikes[s]:
-                rec.record(
-                    "/gait/events",
-                    {"side": SIDES[s], "kind": "heel_strike", "source": self.spec.heel_strikes},
+                self._emit(
+                    topics.GaitEvent(SIDES[s], "heel_strike", source=self.spec.heel_strikes),
                     sent_ns,
                 )
         if truth is not None:
-            rec.record(
-                "/sim/truth",
-                {"left_phase_pct": truth[0], "right_phase_pct": truth[1]},
-                sent_ns,
-            )
+            self._emit(topics.SimTruth(truth[0], truth[1]), sent_ns)
 
     def _telemetry(self, reading: Reading, cmd: tuple[float, ...]) -> None:
         """Batch samples and offer them to the dashboard at 20 Hz, never waiting."""
@@ -691,7 +679,7 @@ class ControlLoop:
                 else:
                     k += 1
                 if self.recorder is not None and self.tick % round(self.rate_hz) == 0:
-                    self.recorder.record("/loop/stats", self._loop_stats())
+                    self._emit(topics.LoopStats(**self._loop_stats()))
         except KeyboardInterrupt:
             interrupted = True
             self._log("info", "interrupted: fading torque to zero")
@@ -756,16 +744,7 @@ class ControlLoop:
         """Send outside a tick (fade, E-STOP) and record it: the file shows the stop."""
         self._check_gap()
         self.exo.send(cmd)
-        if self.recorder is not None:
-            self.recorder.record(
-                "/torque/command",
-                {
-                    "left_nm": cmd[0],
-                    "right_nm": cmd[1],
-                    "left_applied_nm": math.nan,
-                    "right_applied_nm": math.nan,
-                },
-            )
+        self._emit(topics.TorqueCommand(cmd[0], cmd[1], math.nan, math.nan))
 
     def _loop_stats(self) -> dict[str, Any]:
         return {

@@ -67,6 +67,8 @@ from mcap.records import (
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
+from controller import topics
+
 __all__ = [
     "METADATA_KEYS",
     "METADATA_NAME",
@@ -155,176 +157,27 @@ def release_reserve(directory: Path) -> bool:
 
 @dataclass(frozen=True)
 class TopicSpec:
-    """One channel of a recording: its JSON schema and the keys a payload must carry."""
+    """One channel of a recording: its message type, JSON schema and required keys."""
 
-    schema_name: str
-    schema: Mapping[str, Any]
+    message: type[topics.Message]
+
+    @property
+    def schema_name(self) -> str:
+        return topics.schema_name(self.message)
+
+    @property
+    def schema(self) -> Mapping[str, Any]:
+        return MappingProxyType(topics.json_schema(self.message))
 
     @property
     def required(self) -> tuple[str, ...]:
         return tuple(self.schema.get("required", ()))
 
 
-def _number(description: str) -> dict[str, Any]:
-    # "null" because non-finite floats are written as null (JSON has no NaN).
-    return {"type": ["number", "null"], "description": description}
-
-
-def _integer(description: str) -> dict[str, Any]:
-    return {"type": "integer", "description": description}
-
-
-def _string(description: str, enum: tuple[str, ...] | None = None) -> dict[str, Any]:
-    spec: dict[str, Any] = {"type": "string", "description": description}
-    if enum is not None:
-        spec["enum"] = list(enum)
-    return spec
-
-
-_SIDE = _string("Which leg.", ("left", "right"))
-
-
-def _topic(
-    name: str, description: str, properties: dict[str, Any], required: tuple[str, ...]
-) -> TopicSpec:
-    return TopicSpec(
-        schema_name=f"hipexo.{name}",
-        schema=MappingProxyType(
-            {
-                "$schema": "https://json-schema.org/draft/2020-12/schema",
-                "title": f"hipexo.{name}",
-                "description": description,
-                "type": "object",
-                "properties": properties,
-                "required": list(required),
-                # Producers may add fields (e.g. diagnostics) without a schema change;
-                # the required ones are checked by the writer.
-                "additionalProperties": True,
-            }
-        ),
-    )
-
-
-#: Every topic a recording may hold, with its JSON schema: the one table of channels.
+#: Every topic a recording may hold, with its message type (:mod:`controller.topics`,
+#: where each is declared once): the one table of channels.
 TOPICS: Final[Mapping[str, TopicSpec]] = MappingProxyType(
-    {
-        "/hip/angles": _topic(
-            "HipAngles",
-            "Hip flexion angles read from the encoders this tick.",
-            {
-                "left_deg": _number("Left hip angle, degrees, flexion positive."),
-                "right_deg": _number("Right hip angle, degrees, flexion positive."),
-            },
-            ("left_deg", "right_deg"),
-        ),
-        "/gait/events": _topic(
-            "GaitEvent",
-            "A gait event of one leg.",
-            {
-                "side": _SIDE,
-                "kind": _string("Event kind, e.g. heel_strike or toe_off."),
-                "source": _string("Where it came from: force-plate, kinematic or sim."),
-            },
-            ("side", "kind"),
-        ),
-        "/phase/estimate": _topic(
-            "PhaseEstimate",
-            "Gait phase estimated by the controller, 0-100 % from heel strike.",
-            {
-                "left_pct": _number("Left gait phase, percent."),
-                "right_pct": _number("Right gait phase, percent."),
-                "left_held": {"type": "boolean", "description": "Zero-order hold (late)."},
-                "right_held": {"type": "boolean", "description": "Zero-order hold (late)."},
-            },
-            ("left_pct", "right_pct"),
-        ),
-        "/torque/command": _topic(
-            "TorqueCommand",
-            "Torque sent to the motors, after the safety envelope.",
-            {
-                "left_nm": _number("Left hip torque command, N*m."),
-                "right_nm": _number("Right hip torque command, N*m."),
-            },
-            ("left_nm", "right_nm"),
-        ),
-        "/adaptation/update": _topic(
-            "AdaptationUpdate",
-            "One online update of a side's estimator head.",
-            {
-                "side": _SIDE,
-                "latency_ms": _number("End to end, trigger in the loop to weights in use."),
-                "bins": _integer("Bins in the gait-manifold replay buffer."),
-                "replayed": _integer("Bins replayed in this update."),
-                "loss": _number("Training loss of the update."),
-                "accepted": {"type": "boolean", "description": "False: non-finite, rejected."},
-            },
-            ("side", "latency_ms", "bins", "replayed"),
-        ),
-        "/replay/bins": _topic(
-            "ReplayBins",
-            "The replay buffer of one side after an update.",
-            {
-                "side": _SIDE,
-                "bins": {
-                    "type": "array",
-                    "items": {
-                        "type": "object",
-                        "properties": {
-                            "key": {
-                                "type": "array",
-                                "items": {"type": "integer"},
-                                "minItems": 3,
-                                "maxItems": 3,
-                                "description": "Grid key, floor(latent / grid interval).",
-                            },
-                            "latent": {
-                                "type": "array",
-                                "items": {"type": ["number", "null"]},
-                                "minItems": 3,
-                                "maxItems": 3,
-                                "description": "PC1, PC2, cycle duration.",
-                            },
-                            "rmse_pct": _number("Current phase RMSE on the bin, percent."),
-                        },
-                        "required": ["key", "latent", "rmse_pct"],
-                        "additionalProperties": True,
-                    },
-                },
-            },
-            ("side", "bins"),
-        ),
-        "/loop/stats": _topic(
-            "LoopStats",
-            "Control-loop timing statistics.",
-            {
-                "ticks": _integer("Ticks since the trial started."),
-                "missed_deadlines": _integer("Ticks that ended after their deadline."),
-                "period_ms": _number("Measured tick period, ms."),
-                "compute_ms": _number("Compute time of the tick, ms."),
-                "recorder_dropped": _integer("Messages the recorder dropped so far."),
-            },
-            ("ticks", "missed_deadlines", "period_ms", "compute_ms"),
-        ),
-        "/log": _topic(
-            "Log",
-            "A log line worth keeping with the trial (faults, state changes).",
-            {
-                "level": _string("Severity.", ("debug", "info", "warning", "error", "critical")),
-                "message": _string("Human-readable text."),
-                "source": _string("Component that logged it."),
-            },
-            ("level", "message"),
-        ),
-        "/sim/truth": _topic(
-            "SimTruth",
-            "Simulator ground truth (simulation only).",
-            {
-                "left_phase_pct": _number("True left gait phase, percent."),
-                "right_phase_pct": _number("True right gait phase, percent."),
-            },
-            ("left_phase_pct", "right_phase_pct"),
-        ),
-    }
+    {m.TOPIC: TopicSpec(m) for m in topics.MESSAGES}
 )
 
 
@@ -391,13 +244,14 @@ def _jsonable(value: Any) -> Any:
 
 
 def _encode(spec: TopicSpec, payload: Any) -> bytes:
+    """The payload as its channel's JSON, checked against the channel's message type."""
     if not isinstance(payload, Mapping):
         raise TypeError(f"payload must be a mapping, got {type(payload).__name__}")
-    missing = [key for key in spec.required if key not in payload]
-    if missing:
-        raise ValueError(f"{spec.schema_name} payload lacks {missing}")
-    text = json.dumps(_jsonable(payload), allow_nan=False, separators=(",", ":"))
-    return text.encode()
+    plain = _jsonable(payload)
+    why = topics.check_payload(spec.message, plain)
+    if why is not None:
+        raise ValueError(f"{spec.schema_name} payload does not fit its schema: {why}")
+    return json.dumps(plain, allow_nan=False, separators=(",", ":")).encode()
 
 
 def part_path(path: str | os.PathLike[str]) -> Path:

@@ -84,7 +84,7 @@ def _record(path: Path, trial_id: int, seconds: float = 2.0) -> None:
         if k % 50 == 25:
             rec.record(
                 "/adaptation/update",
-                {"side": "left", "latency_ms": 1400.0 + k, "bins": 1, "replayed": 0},
+                {"side": "left", "latency_ms": 1400.0 + k, "bins": 1, "replayed": []},
                 ns,
             )
     rec.close()

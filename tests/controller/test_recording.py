@@ -68,7 +68,13 @@ def _tick_payloads(tick: int) -> list[tuple[str, dict[str, Any]]]:
         out.append(
             (
                 "/adaptation/update",
-                {"side": "right", "latency_ms": 12.5, "bins": 4, "replayed": 2, "loss": 0.01},
+                {
+                    "side": "right",
+                    "latency_ms": 12.5,
+                    "bins": 4,
+                    "replayed": ["1,-2,3", "0,0,3"],
+                    "loss": 0.01,
+                },
             )
         )
         out.append(
