@@ -814,15 +814,24 @@ def load_contra_fusion(path: str | Path) -> ContraFusion | None:
 class FootswitchModel:
     """A heel switch (FSR insole) per foot: true heel contact plus a timing error.
 
+    The one footswitch of the project: the simulated device's switch frames
+    (:func:`controller.sim.device.footswitch_events`) and the offline evaluation's
+    footswitch labels and calibration walks are drawn here, so the runtime and the
+    evaluation see the same sensor.
+
     Published accuracy: pressure-insole contact detection against an instrumented
     treadmill reaches 1-5 ms mean absolute error with the best algorithm (Blades et
     al. 2023, Sensors 23:2736, on -6..+6 deg grades, against a 40 N force
-    threshold); a single heel FSR fires on heel loading, not first contact, and in hemiparetic
-    gait the heel often lands late or flat-footed. We therefore take a conservative
-    model: a late bias of ``bias_ms`` (15 ms) on every event, a per-donning bias of
-    sd ``donning_sd_ms`` (10 ms: placement of the sensor under the heel), white
-    jitter of sd ``jitter_sd_ms`` (10 ms), and the 100 Hz sampling of the bus
-    (events fall on ticks). Constructor arguments; deterministic from ``seed``.
+    threshold); footswitches against a force plate, 2.4 +- 2.1 ms in able-bodied
+    walkers (Hanlon & Anderson 2009, Gait Posture 30:523-527). A single heel FSR fires on
+    heel loading, not first contact, and in hemiparetic gait the heel often lands late
+    or flat-footed. We therefore take a conservative model: a late bias of ``bias_ms``
+    (15 ms) on every event, a per-donning bias of sd ``donning_sd_ms`` (10 ms: the
+    placement of the sensor under the heel stays for the donning, so its error is
+    shared by every event of it), white jitter of sd ``jitter_sd_ms`` (10 ms), and the
+    100 Hz sampling of the bus (events fall on ticks). The error is not clipped: a
+    force plate's 40 N threshold also lags first contact, and Blades et al. report
+    signed errors either way. Constructor arguments; deterministic from ``seed``.
     """
 
     def __init__(
@@ -832,6 +841,9 @@ class FootswitchModel:
         donning_sd_ms: float = 10.0,
         rate_hz: float = 100.0,
     ) -> None:
+        values = (bias_ms, jitter_sd_ms, donning_sd_ms, rate_hz)
+        if not all(math.isfinite(v) for v in values):
+            raise ValueError(f"footswitch settings must be finite, got {values}")
         if min(jitter_sd_ms, donning_sd_ms) < 0 or not rate_hz > 0:
             raise ValueError("jitter_sd_ms and donning_sd_ms must be >= 0 and rate_hz > 0")
         if abs(bias_ms) > 200:
@@ -844,9 +856,32 @@ class FootswitchModel:
     def events(self, truth: NDArray[np.integer], n: int, seed: int) -> IntArray:
         """Switch events (sample indices, sorted, unique, inside [0, n)) for true strikes."""
         rng = np.random.default_rng([seed, 0xF5])
-        tru = np.asarray(truth, dtype=np.int64)
-        bias = self.bias_ms + self.donning_sd_ms * rng.standard_normal()
-        err_ms = bias + self.jitter_sd_ms * rng.standard_normal(len(tru))
-        ev = tru + np.round(err_ms * self.rate_hz / 1000.0).astype(np.int64)
-        ev = np.unique(ev[(ev >= 0) & (ev < n)])
-        return ev.astype(np.int64)
+        return self._place(truth, self._donning_bias_ms(rng), rng, n)
+
+    def contacts(
+        self,
+        strikes: NDArray[np.integer],
+        heel_offs: NDArray[np.floating],
+        n: int,
+        seed: int,
+        foot: int,
+    ) -> tuple[IntArray, IntArray]:
+        """One foot's switch closing (contact on, from the true heel strikes) and
+        opening (contact off, from heel rise), sample indices inside [0, n): one donning,
+        so one bias for both. The opening's timing error is taken as the closing's (an
+        assumption: the studies timed initial contact only)."""
+        rng = np.random.default_rng([seed, 0xF5, 1 + foot])
+        bias = self._donning_bias_ms(rng)
+        return self._place(strikes, bias, rng, n), self._place(heel_offs, bias, rng, n)
+
+    def _donning_bias_ms(self, rng: np.random.Generator) -> float:
+        return self.bias_ms + self.donning_sd_ms * float(rng.standard_normal())
+
+    def _place(
+        self, times: NDArray[Any], bias_ms: float, rng: np.random.Generator, n: int
+    ) -> IntArray:
+        """Each time on its nearest sample, plus the bias and its own jitter in samples."""
+        t = np.rint(np.asarray(times, dtype=np.float64)).astype(np.int64)
+        err_ms = bias_ms + self.jitter_sd_ms * rng.standard_normal(len(t))
+        ev = t + np.round(err_ms * self.rate_hz / 1000.0).astype(np.int64)
+        return np.unique(ev[(ev >= 0) & (ev < n)]).astype(np.int64)

@@ -72,6 +72,7 @@ import can
 import numpy as np
 from numpy.typing import NDArray
 
+from controller.gait_events import FootswitchModel
 from controller.hardware.ak80_9 import (
     DEFAULT_HOST_ID,
     MAX_MOTOR_ID,
@@ -144,16 +145,10 @@ __all__ = [
 
 SIDES: Final[tuple[Side, Side]] = ("left", "right")
 
-#: Heel switch (FSR under the heel) against the force plate's initial contact: the
-#: offline evaluation's conservative model (:class:`controller.gait_events.
-#: FootswitchModel`: a late bias of 15 ms, per-donning sd 10 ms and jitter sd 10 ms;
-#: Blades et al. 2023 report 1-5 ms for the best insole algorithm on able-bodied
-#: walkers, Hanlon & Anderson 2009 2.4 ± 2.1 ms, but a heel FSR fires on heel loading and
-#: hemiparetic heels often land late or flat), so the runtime's footswitch and the
-#: evaluation's are the same sensor: each event's delay is drawn from N(15, 14.1) ms
-#: (the two SDs combined), clipped at 0.
-FOOTSWITCH_DELAY_MS: Final = 15.0
-FOOTSWITCH_DELAY_SD_MS: Final = 14.1
+#: The heel switch (FSR under the heel) is the evaluation's, one model for both
+#: (:class:`controller.gait_events.FootswitchModel`, with its sources): a late bias, a
+#: per-donning bias and white jitter against the force plate's initial contact.
+FOOTSWITCH: Final = FootswitchModel()
 #: The heel leaves the ground (heel rise) at 31 % of the cycle when toe-off is at 62 %,
 #: i.e. half-way through stance (J. Perry & J. M. Burnfield, *Gait Analysis*, 2nd ed.,
 #: 2010, ch. 4, terminal stance); scaled by each side's own stance fraction.
@@ -228,9 +223,11 @@ class DeviceSpec:
     truth_id: int = DEFAULT_TRUTH_ID
     left_footswitch_id: int = DEFAULT_LEFT_FOOTSWITCH_ID
     right_footswitch_id: int = DEFAULT_RIGHT_FOOTSWITCH_ID
-    #: Footswitch timing error against the force plate (see FOOTSWITCH_DELAY_MS).
-    footswitch_delay_ms: float = FOOTSWITCH_DELAY_MS
-    footswitch_delay_sd_ms: float = FOOTSWITCH_DELAY_SD_MS
+    #: Footswitch timing error against the force plate (:class:`FootswitchModel`): late
+    #: bias, per-donning sd, jitter sd (ms).
+    footswitch_bias_ms: float = FOOTSWITCH.bias_ms
+    footswitch_donning_sd_ms: float = FOOTSWITCH.donning_sd_ms
+    footswitch_jitter_sd_ms: float = FOOTSWITCH.jitter_sd_ms
     #: Hip angle of the standing patient (serve_forever). The simulator's angles are
     #: relative to anatomical neutral, which a standing calibration defines, so 0.
     standing_hip_deg: float = 0.0
@@ -286,18 +283,22 @@ class DeviceSpec:
         )
         if not all(0 <= i <= _MAX_STANDARD_ID for i in sensor_ids) or len(set(sensor_ids)) != 5:
             raise ValueError(f"sensor ids must be distinct standard ids: {sensor_ids}")
-        if not (
-            math.isfinite(self.footswitch_delay_ms)
-            and math.isfinite(self.footswitch_delay_sd_ms)
-            and self.footswitch_delay_sd_ms >= 0.0
-        ):
-            raise ValueError("footswitch delay and its SD must be finite, the SD >= 0")
+        self.footswitch()  # the model checks its settings
         if not (math.isfinite(self.power_cycle_off_s) and self.power_cycle_off_s > 0.0):
             raise ValueError(f"power_cycle_off_s must be > 0, got {self.power_cycle_off_s}")
         if not (math.isfinite(self.chunk_s) and self.chunk_s >= 10.0):
             raise ValueError(f"chunk_s must be at least 10 s, got {self.chunk_s}")
         if set(sensor_ids) & {*motor_ids, DEFAULT_HOST_ID}:
             raise ValueError(f"sensor ids {sensor_ids} collide with the motor or host id")
+
+    def footswitch(self) -> FootswitchModel:
+        """This device's heel switches (the evaluation's model, these settings)."""
+        return FootswitchModel(
+            bias_ms=self.footswitch_bias_ms,
+            jitter_sd_ms=self.footswitch_jitter_sd_ms,
+            donning_sd_ms=self.footswitch_donning_sd_ms,
+            rate_hz=self.rate_hz,
+        )
 
     def segment(self) -> Segment:
         return Segment(self.task, self.speed_mps, self.duration_s, incline_deg=self.incline_deg)
@@ -351,23 +352,21 @@ class DeviceSpec:
 def footswitch_events(
     recording: GaitRecording,
     *,
-    delay_ms: float = FOOTSWITCH_DELAY_MS,
-    delay_sd_ms: float = FOOTSWITCH_DELAY_SD_MS,
+    model: FootswitchModel | None = None,
     seed: int = 0,
 ) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
     """Samples on which each heel switch closes (contact on) and opens (contact off).
 
-    Contact on: the simulator's heel strike (the force plate's contact) plus a delay
-    drawn per event from N(``delay_ms``, ``delay_sd_ms``), clipped at 0 (Hanlon &
-    Anderson 2009, see FOOTSWITCH_DELAY_MS). Contact off: heel rise, half-way through
-    that side's stance (HEEL_OFF_FRACTION_OF_STANCE of its stance fraction of the
-    stride), with a delay from the same distribution (an assumption: the study timed
-    initial contact only). Events are sent on the nearest 100 Hz sample. Seeded, so
-    the same trial gives the same events. Returns ``(on, off)``, each [sample, side].
+    Contact on: the simulator's heel strike (the force plate's contact) with the
+    timing error of ``model`` (default the evaluation's :class:`FootswitchModel`: one
+    bias per donning, jitter per event). Contact off: heel rise, half-way through that
+    side's stance (HEEL_OFF_FRACTION_OF_STANCE of its stance fraction of the stride),
+    with the same donning's error (:meth:`FootswitchModel.contacts`). Seeded, so the
+    same trial gives the same events. Returns ``(on, off)``, each [sample, side].
     """
     n = len(recording)
     rate = recording.rate_hz
-    rng = np.random.default_rng([seed, 0xF005])
+    switch = model or FootswitchModel(rate_hz=rate)
     on = np.zeros((n, 2), dtype=bool)
     off = np.zeros((n, 2), dtype=bool)
     for side in range(2):
@@ -378,11 +377,9 @@ def footswitch_events(
         stride = np.append(strides, strides[-1] if len(strides) else rate)
         stance = recording.subject.sides[side].stance_fraction
         heel_off = hs + HEEL_OFF_FRACTION_OF_STANCE * stance * stride
-        for times, out in ((hs.astype(float), on), (heel_off, off)):
-            delay = np.clip(rng.normal(delay_ms, delay_sd_ms, len(times)), 0.0, None)
-            idx = np.rint(times + delay * 1e-3 * rate).astype(np.int64)
-            idx = idx[(idx >= 0) & (idx < n)]
-            out[idx, side] = True
+        closes, opens = switch.contacts(hs, heel_off, n, seed, foot=side)
+        on[closes, side] = True
+        off[opens, side] = True
     return on, off
 
 
@@ -440,10 +437,7 @@ class _Device:
         self.velocities_rad_s: NDArray[np.float64] = velocity
         self.heel_strikes = recording.heel_strike
         self.contact_on, self.contact_off = footswitch_events(
-            recording,
-            delay_ms=spec.footswitch_delay_ms,
-            delay_sd_ms=spec.footswitch_delay_sd_ms,
-            seed=seed,
+            recording, model=spec.footswitch(), seed=seed
         )
         self.first_sample = first_sample
 

@@ -116,6 +116,7 @@ def test_truth_frames_are_read_only_when_a_truth_id_is_given(
 
 
 def test_simulated_footswitch_follows_heel_strike_and_heel_rise() -> None:
+    from controller.gait_events import FootswitchModel
     from controller.sim import device, gait
 
     subject = gait.make_subject("hemiplegic", 2)
@@ -127,10 +128,13 @@ def test_simulated_footswitch_follows_heel_strike_and_heel_rise() -> None:
         hs = rec.heel_strike_indices(side)
         on_idx = np.flatnonzero(on[:, side])
         assert len(on_idx) == len(hs)
-        # The evaluation's heel-FSR model: never early, 15 ms late on average (sd ~14 ms).
+        # The evaluation's heel-FSR model: one late bias per donning (15 ms, sd 10 ms),
+        # jitter of sd 10 ms around it.
         lag = (on_idx - hs) * 10.0  # ms at 100 Hz
-        assert lag.min() >= 0 and lag.max() <= 80
-        assert 8.0 < np.mean(lag) < 25.0
+        assert -15.0 < np.mean(lag) < 45.0
+        assert 7.0 < np.std(lag) < 14.0
+        closes, _ = FootswitchModel().contacts(hs, hs.astype(float), len(rec), 4, foot=side)
+        np.testing.assert_array_equal(on_idx, closes)
         # Heel off half-way through stance, before the next heel strike.
         off_idx = np.flatnonzero(off[:, side])
         stance = subject.sides[side].stance_fraction
@@ -138,7 +142,8 @@ def test_simulated_footswitch_follows_heel_strike_and_heel_rise() -> None:
         rel = (off_idx[: len(hs) - 1] - hs[: len(off_idx[: len(hs) - 1])]) / stride
         assert np.allclose(np.median(rel), 0.5 * stance, atol=0.03)
     # A configurable delay moves every contact later by that much.
-    late_on, _ = device.footswitch_events(rec, delay_ms=50.0, delay_sd_ms=0.0)
+    exact = FootswitchModel(bias_ms=50.0, jitter_sd_ms=0.0, donning_sd_ms=0.0)
+    late_on, _ = device.footswitch_events(rec, model=exact)
     assert np.array_equal(np.flatnonzero(late_on[:, 0]), rec.heel_strike_indices(0) + 5)
 
 
