@@ -45,7 +45,7 @@ from dataclasses import dataclass, field
 from importlib import metadata as importlib_metadata
 from pathlib import Path
 from types import MappingProxyType, TracebackType
-from typing import Any, Final, Literal
+from typing import Any, BinaryIO, Final, Literal
 
 import lz4.frame
 import zstandard
@@ -988,6 +988,81 @@ def _describe(exc: BaseException) -> str:
     return f"{name}: {exc}" if str(exc) else name
 
 
+@dataclass
+class _Scan:
+    """How far a recording reads whole, record by record (:func:`_copy_whole`)."""
+
+    copier: _Copier | None = None  # made once the input's header is known
+    good_end: int = 0  # end of the last record that was read whole
+    data_complete: bool = False
+    finished: bool = False
+    stopped_by: str | None = None
+
+
+def _copy_whole(file: BinaryIO, size: int, writer: Writer) -> _Scan:
+    """Copy every record of ``file`` (past its magic) that decodes whole into ``writer``,
+    up to the first that does not: the cut."""
+    scan = _Scan(good_end=len(_MAGIC))
+    reader = StreamReader(file, emit_chunks=True, record_size_limit=size).records
+    while True:
+        try:
+            record = next(reader, None)
+            if record is None:
+                break
+            if isinstance(record, Header):
+                writer.start(profile=record.profile, library=record.library)
+                scan.copier = _Copier(writer)
+                scan.good_end = file.tell()
+                continue
+            if scan.copier is None:
+                raise ValueError("no header record")
+            if isinstance(record, Chunk):
+                # Decoded whole before anything is copied: a bad chunk adds nothing.
+                for inner in _chunk_records(record):
+                    scan.copier.add(inner)
+            elif isinstance(record, DataEnd):
+                scan.data_complete = True
+            elif not scan.data_complete:
+                # After DataEnd only the summary follows: indexes and repeats.
+                scan.copier.add(record)
+            scan.good_end = file.tell()
+            if isinstance(record, Footer):
+                next(reader, None)  # reads the closing magic, or fails on a cut
+                scan.good_end = file.tell()
+                scan.finished = scan.good_end == size
+                break
+        except OSError:
+            raise  # a failing disk is not a cut in the file
+        except Exception as exc:
+            # The decoder fails in many ways at a cut (EndOfFile, struct.error,
+            # zstd/lz4 errors, a CRC mismatch): all of them mean "the cut is here".
+            scan.stopped_by = _describe(exc)
+            break
+    return scan
+
+
+def _recovered_path(src: Path, path_out: str | os.PathLike[str] | None) -> Path:
+    if path_out is not None:
+        return Path(path_out)
+    if src.name.endswith(_PART_SUFFIX):
+        return src.with_name(src.name[: -len(_PART_SUFFIX)])
+    return src
+
+
+def _place_recovered(src: Path, dst: Path, tmp: Path, was_valid: bool) -> None:
+    """The rewrite ``tmp`` to its final name ``dst``; a valid input is kept instead."""
+    if was_valid:
+        # Keep a valid file byte for byte (its indexes, everything) rather than the rewrite.
+        if dst == src:
+            tmp.unlink()
+        else:
+            shutil.copyfile(src, tmp)
+            os.replace(tmp, dst)
+    else:
+        os.replace(tmp, dst)
+        _fsync_dir(dst.parent)
+
+
 def recover(
     path_in: str | os.PathLike[str], path_out: str | os.PathLike[str] | None = None
 ) -> RecoveryReport:
@@ -1006,12 +1081,7 @@ def recover(
     Raises ValueError if the input is not an MCAP file at all.
     """
     src = Path(path_in)
-    if path_out is not None:
-        dst = Path(path_out)
-    elif src.name.endswith(_PART_SUFFIX):
-        dst = src.with_name(src.name[: -len(_PART_SUFFIX)])
-    else:
-        dst = src
+    dst = _recovered_path(src, path_out)
     size = src.stat().st_size
     tmp = dst.with_name(dst.name + ".recovering")
 
@@ -1024,58 +1094,18 @@ def recover(
             raise ValueError(f"{src} is not an MCAP file")
         file.seek(0)
         writer = Writer(out, compression=CompressionType.ZSTD)
-        copier: _Copier | None = None  # made once the input's header is known
-        good_end = 0  # end of the last record that was read whole
-        data_complete = False
-        finished = False
-        stopped_by: str | None = None
-        if len(head) == len(_MAGIC):
-            good_end = len(_MAGIC)
-            reader = StreamReader(file, emit_chunks=True, record_size_limit=size).records
-            while True:
-                try:
-                    record = next(reader, None)
-                    if record is None:
-                        break
-                    if isinstance(record, Header):
-                        writer.start(profile=record.profile, library=record.library)
-                        copier = _Copier(writer)
-                        good_end = file.tell()
-                        continue
-                    if copier is None:
-                        raise ValueError("no header record")
-                    if isinstance(record, Chunk):
-                        # Decoded whole before anything is copied: a bad chunk adds nothing.
-                        for inner in _chunk_records(record):
-                            copier.add(inner)
-                    elif isinstance(record, DataEnd):
-                        data_complete = True
-                    elif not data_complete:
-                        # After DataEnd only the summary follows: indexes and repeats.
-                        copier.add(record)
-                    good_end = file.tell()
-                    if isinstance(record, Footer):
-                        next(reader, None)  # reads the closing magic, or fails on a cut
-                        good_end = file.tell()
-                        finished = good_end == size
-                        break
-                except OSError:
-                    raise  # a failing disk is not a cut in the file
-                except Exception as exc:
-                    # The decoder fails in many ways at a cut (EndOfFile, struct.error,
-                    # zstd/lz4 errors, a CRC mismatch): all of them mean "the cut is here".
-                    stopped_by = _describe(exc)
-                    break
+        scan = _copy_whole(file, size, writer) if len(head) == len(_MAGIC) else _Scan()
+        copier = scan.copier
         if copier is None:
             writer.start(profile=_PROFILE, library=_LIBRARY)
             copier = _Copier(writer)
         salvaged = 0
-        if not data_complete:
-            file.seek(good_end)
+        if not scan.data_complete:
+            file.seek(scan.good_end)
             for record in _partial_chunk_records(file.read()):
                 salvaged += copier.add(record)
-        bytes_lost = size - good_end
-        was_valid = finished and data_complete and stopped_by is None
+        bytes_lost = size - scan.good_end
+        was_valid = scan.finished and scan.data_complete and scan.stopped_by is None
         if not was_valid:
             writer.add_metadata(
                 RECOVERY_METADATA_NAME,
@@ -1084,7 +1114,7 @@ def recover(
                     "bytes_in": str(size),
                     "bytes_lost": str(bytes_lost),
                     "salvaged_messages": str(salvaged),
-                    "stopped_by": stopped_by or "",
+                    "stopped_by": scan.stopped_by or "",
                     "recovered_at_ns": str(time.time_ns()),
                 },
             )
@@ -1092,16 +1122,7 @@ def recover(
             out.flush()
             os.fsync(out.fileno())
 
-    if was_valid:
-        # Keep a valid file byte for byte (its indexes, everything) rather than the rewrite.
-        if dst == src:
-            tmp.unlink()
-        else:
-            shutil.copyfile(src, tmp)
-            os.replace(tmp, dst)
-    else:
-        os.replace(tmp, dst)
-        _fsync_dir(dst.parent)
+    _place_recovered(src, dst, tmp, was_valid)
     return RecoveryReport(
         path_in=src,
         path_out=dst,
@@ -1109,8 +1130,8 @@ def recover(
         messages=dict(copier.messages),
         bytes_in=size,
         bytes_lost=bytes_lost,
-        data_complete=data_complete,
+        data_complete=scan.data_complete,
         salvaged=salvaged,
         metadata_records=copier.metadata_records,
-        stopped_by=stopped_by,
+        stopped_by=scan.stopped_by,
     )
