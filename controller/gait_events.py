@@ -514,6 +514,35 @@ def _contra_ready(
     return center + half + max(1, round(CONTRA_EDGE_S * rate))
 
 
+def _check_refine_input(
+    x: NDArray[np.float64],
+    det: NDArray[np.int64],
+    offset_fraction: float,
+    contra_deg: NDArray[np.floating] | None,
+    contra_offset_fraction: float | None,
+    agree_fraction: float,
+) -> NDArray[np.float64] | None:
+    """:func:`refine_heel_strikes`' arguments checked; the contralateral samples or None."""
+    if x.ndim != 1:
+        raise ValueError(f"hip_deg must have shape (N,), got {x.shape}")
+    if not -0.5 < offset_fraction < 0.5:
+        raise ValueError(f"offset_fraction must be in (-0.5, 0.5), got {offset_fraction}")
+    if len(det) and (det.min() < 0 or det.max() >= len(x)):
+        raise ValueError("detections must index into hip_deg")
+    if contra_deg is None:
+        return None
+    contra = np.asarray(contra_deg, dtype=np.float64)
+    if contra.shape != x.shape:
+        raise ValueError(f"contra_deg must have the shape of hip_deg {x.shape}, got {contra.shape}")
+    if contra_offset_fraction is None or not -0.5 < contra_offset_fraction < 0.5:
+        raise ValueError(
+            f"contra_deg needs contra_offset_fraction in (-0.5, 0.5), got {contra_offset_fraction}"
+        )
+    if not 0.0 < agree_fraction < 0.5:
+        raise ValueError(f"agree_fraction must be in (0, 0.5), got {agree_fraction}")
+    return contra
+
+
 def refine_heel_strikes(
     hip_deg: NDArray[np.floating],
     detections: NDArray[np.integer],
@@ -571,26 +600,9 @@ def refine_heel_strikes(
     """
     x = np.asarray(hip_deg, dtype=np.float64)
     det = np.asarray(detections, dtype=np.int64)
-    if x.ndim != 1:
-        raise ValueError(f"hip_deg must have shape (N,), got {x.shape}")
-    if not -0.5 < offset_fraction < 0.5:
-        raise ValueError(f"offset_fraction must be in (-0.5, 0.5), got {offset_fraction}")
-    if len(det) and (det.min() < 0 or det.max() >= len(x)):
-        raise ValueError("detections must index into hip_deg")
-    contra: NDArray[np.float64] | None = None
-    if contra_deg is not None:
-        contra = np.asarray(contra_deg, dtype=np.float64)
-        if contra.shape != x.shape:
-            raise ValueError(
-                f"contra_deg must have the shape of hip_deg {x.shape}, got {contra.shape}"
-            )
-        if contra_offset_fraction is None or not -0.5 < contra_offset_fraction < 0.5:
-            raise ValueError(
-                "contra_deg needs contra_offset_fraction in (-0.5, 0.5), got "
-                f"{contra_offset_fraction}"
-            )
-        if not 0.0 < agree_fraction < 0.5:
-            raise ValueError(f"agree_fraction must be in (0, 0.5), got {agree_fraction}")
+    contra = _check_refine_input(
+        x, det, offset_fraction, contra_deg, contra_offset_fraction, agree_fraction
+    )
     win = max(2, round(window_s * rate_hz))
     peaks = np.empty(len(det), dtype=np.int64)
     for k, d in enumerate(det.tolist()):
@@ -614,22 +626,36 @@ def refine_heel_strikes(
     labels = np.clip(labels, 0, len(x) - 1)
     ready = np.maximum(det, labels)
     if contra is not None and contra_offset_fraction is not None:
-        for k in range(len(det)):
-            stride = float(strides[k])
-            if not stride > 0:
-                continue
-            own = int(labels[k])
-            ready[k] = max(
-                int(ready[k]),
-                _contra_ready(own, stride, contra_offset_fraction, agree_fraction, rate_hz),
-            )
-            center = own - round(contra_offset_fraction * stride)
-            half = max(1, round(agree_fraction * stride))
-            ext = _contra_extension_max(contra, center, half, rate_hz, cutoff_hz)
-            if ext is not None:
-                other = ext + contra_offset_fraction * stride
-                labels[k] = min(max(round(0.5 * (own + other)), 0), len(x) - 1)
+        fusion = ContraFusion(contra_offset_fraction, agree_fraction)
+        _fuse_contralateral(labels, ready, strides, contra, fusion, rate_hz, cutoff_hz)
     return labels.astype(np.int64), ready.astype(np.int64)
+
+
+def _fuse_contralateral(
+    labels: NDArray[np.int64],
+    ready: NDArray[np.int64],
+    strides: NDArray[np.float64],
+    contra: NDArray[np.float64],
+    fusion: ContraFusion,
+    rate_hz: float,
+    cutoff_hz: float,
+) -> None:
+    """:func:`refine_heel_strikes`' contralateral fusion, in place: each label the mean
+    of its flexion-maximum estimate and the other hip's extension maximum where they
+    agree; its ``ready`` no earlier than the contralateral samples it needs."""
+    off, agree = fusion.contra_offset_fraction, fusion.agree_fraction
+    for k in range(len(labels)):
+        stride = float(strides[k])
+        if not stride > 0:
+            continue
+        own = int(labels[k])
+        ready[k] = max(int(ready[k]), _contra_ready(own, stride, off, agree, rate_hz))
+        center = own - round(off * stride)
+        half = max(1, round(agree * stride))
+        ext = _contra_extension_max(contra, center, half, rate_hz, cutoff_hz)
+        if ext is not None:
+            other = ext + off * stride
+            labels[k] = min(max(round(0.5 * (own + other)), 0), len(contra) - 1)
 
 
 def fit_contralateral_offset(
