@@ -679,7 +679,7 @@ class ControlLoop:
                 else:
                     k += 1
                 if self.recorder is not None and self.tick % round(self.rate_hz) == 0:
-                    self._emit(topics.LoopStats(**self._loop_stats()))
+                    self._emit(topics.LoopStats.of(self._loop_stats()))
         except KeyboardInterrupt:
             interrupted = True
             self._log("info", "interrupted: fading torque to zero")

@@ -23,7 +23,7 @@ import types
 import typing
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Self
 
 SIDE_ENUM = ("left", "right")
 LOG_LEVELS = ("debug", "info", "warning", "error", "critical")
@@ -63,6 +63,12 @@ class Message:
                 value = [v.payload() for v in value]
             out[name] = value
         return out
+
+    @classmethod
+    def of(cls, values: Mapping[str, Any]) -> Self:
+        """The message from a mapping holding its required fields: keys it does not
+        declare are left out (declare a field here to record it)."""
+        return cls(**{name: values.get(name) for name, _ in _fields_of(cls) if name in values})
 
 
 _FIELDS: dict[type, tuple[tuple[str, bool], ...]] = {}

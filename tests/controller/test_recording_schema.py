@@ -65,3 +65,12 @@ def test_replayed_is_the_list_of_bin_keys_and_a_wrong_type_is_not_written(
         rec.record(topics.HipAngles.TOPIC, {"left_deg": "1", "right_deg": 2.0})
     stats = rec.close()
     assert stats.messages[good.TOPIC] == 1 and stats.invalid == 3
+
+
+def test_a_message_from_a_mapping_takes_its_declared_fields() -> None:
+    stats = {"ticks": 5, "missed_deadlines": 0, "period_ms": 10.0, "compute_ms": None, "x": 1}
+    msg = topics.LoopStats.of(stats)
+    assert msg.payload() == {k: v for k, v in stats.items() if k != "x"}
+    assert topics.check_payload(topics.LoopStats, msg.payload()) is None
+    with pytest.raises(TypeError):
+        topics.LoopStats.of({"ticks": 5})  # lacks the other required fields
