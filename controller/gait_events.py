@@ -514,6 +514,35 @@ def _contra_ready(
     return center + half + max(1, round(CONTRA_EDGE_S * rate))
 
 
+def _check_refine_input(
+    x: NDArray[np.float64],
+    det: NDArray[np.int64],
+    offset_fraction: float,
+    contra_deg: NDArray[np.floating] | None,
+    contra_offset_fraction: float | None,
+    agree_fraction: float,
+) -> NDArray[np.float64] | None:
+    """:func:`refine_heel_strikes`' arguments checked; the contralateral samples or None."""
+    if x.ndim != 1:
+        raise ValueError(f"hip_deg must have shape (N,), got {x.shape}")
+    if not -0.5 < offset_fraction < 0.5:
+        raise ValueError(f"offset_fraction must be in (-0.5, 0.5), got {offset_fraction}")
+    if len(det) and (det.min() < 0 or det.max() >= len(x)):
+        raise ValueError("detections must index into hip_deg")
+    if contra_deg is None:
+        return None
+    contra = np.asarray(contra_deg, dtype=np.float64)
+    if contra.shape != x.shape:
+        raise ValueError(f"contra_deg must have the shape of hip_deg {x.shape}, got {contra.shape}")
+    if contra_offset_fraction is None or not -0.5 < contra_offset_fraction < 0.5:
+        raise ValueError(
+            f"contra_deg needs contra_offset_fraction in (-0.5, 0.5), got {contra_offset_fraction}"
+        )
+    if not 0.0 < agree_fraction < 0.5:
+        raise ValueError(f"agree_fraction must be in (0, 0.5), got {agree_fraction}")
+    return contra
+
+
 def refine_heel_strikes(
     hip_deg: NDArray[np.floating],
     detections: NDArray[np.integer],
@@ -571,26 +600,9 @@ def refine_heel_strikes(
     """
     x = np.asarray(hip_deg, dtype=np.float64)
     det = np.asarray(detections, dtype=np.int64)
-    if x.ndim != 1:
-        raise ValueError(f"hip_deg must have shape (N,), got {x.shape}")
-    if not -0.5 < offset_fraction < 0.5:
-        raise ValueError(f"offset_fraction must be in (-0.5, 0.5), got {offset_fraction}")
-    if len(det) and (det.min() < 0 or det.max() >= len(x)):
-        raise ValueError("detections must index into hip_deg")
-    contra: NDArray[np.float64] | None = None
-    if contra_deg is not None:
-        contra = np.asarray(contra_deg, dtype=np.float64)
-        if contra.shape != x.shape:
-            raise ValueError(
-                f"contra_deg must have the shape of hip_deg {x.shape}, got {contra.shape}"
-            )
-        if contra_offset_fraction is None or not -0.5 < contra_offset_fraction < 0.5:
-            raise ValueError(
-                "contra_deg needs contra_offset_fraction in (-0.5, 0.5), got "
-                f"{contra_offset_fraction}"
-            )
-        if not 0.0 < agree_fraction < 0.5:
-            raise ValueError(f"agree_fraction must be in (0, 0.5), got {agree_fraction}")
+    contra = _check_refine_input(
+        x, det, offset_fraction, contra_deg, contra_offset_fraction, agree_fraction
+    )
     win = max(2, round(window_s * rate_hz))
     peaks = np.empty(len(det), dtype=np.int64)
     for k, d in enumerate(det.tolist()):
@@ -614,22 +626,36 @@ def refine_heel_strikes(
     labels = np.clip(labels, 0, len(x) - 1)
     ready = np.maximum(det, labels)
     if contra is not None and contra_offset_fraction is not None:
-        for k in range(len(det)):
-            stride = float(strides[k])
-            if not stride > 0:
-                continue
-            own = int(labels[k])
-            ready[k] = max(
-                int(ready[k]),
-                _contra_ready(own, stride, contra_offset_fraction, agree_fraction, rate_hz),
-            )
-            center = own - round(contra_offset_fraction * stride)
-            half = max(1, round(agree_fraction * stride))
-            ext = _contra_extension_max(contra, center, half, rate_hz, cutoff_hz)
-            if ext is not None:
-                other = ext + contra_offset_fraction * stride
-                labels[k] = min(max(round(0.5 * (own + other)), 0), len(x) - 1)
+        fusion = ContraFusion(contra_offset_fraction, agree_fraction)
+        _fuse_contralateral(labels, ready, strides, contra, fusion, rate_hz, cutoff_hz)
     return labels.astype(np.int64), ready.astype(np.int64)
+
+
+def _fuse_contralateral(
+    labels: NDArray[np.int64],
+    ready: NDArray[np.int64],
+    strides: NDArray[np.float64],
+    contra: NDArray[np.float64],
+    fusion: ContraFusion,
+    rate_hz: float,
+    cutoff_hz: float,
+) -> None:
+    """:func:`refine_heel_strikes`' contralateral fusion, in place: each label the mean
+    of its flexion-maximum estimate and the other hip's extension maximum where they
+    agree; its ``ready`` no earlier than the contralateral samples it needs."""
+    off, agree = fusion.contra_offset_fraction, fusion.agree_fraction
+    for k in range(len(labels)):
+        stride = float(strides[k])
+        if not stride > 0:
+            continue
+        own = int(labels[k])
+        ready[k] = max(int(ready[k]), _contra_ready(own, stride, off, agree, rate_hz))
+        center = own - round(off * stride)
+        half = max(1, round(agree * stride))
+        ext = _contra_extension_max(contra, center, half, rate_hz, cutoff_hz)
+        if ext is not None:
+            other = ext + off * stride
+            labels[k] = min(max(round(0.5 * (own + other)), 0), len(contra) - 1)
 
 
 def fit_contralateral_offset(
@@ -814,15 +840,24 @@ def load_contra_fusion(path: str | Path) -> ContraFusion | None:
 class FootswitchModel:
     """A heel switch (FSR insole) per foot: true heel contact plus a timing error.
 
+    The one footswitch of the project: the simulated device's switch frames
+    (:func:`controller.sim.device.footswitch_events`) and the offline evaluation's
+    footswitch labels and calibration walks are drawn here, so the runtime and the
+    evaluation see the same sensor.
+
     Published accuracy: pressure-insole contact detection against an instrumented
     treadmill reaches 1-5 ms mean absolute error with the best algorithm (Blades et
     al. 2023, Sensors 23:2736, on -6..+6 deg grades, against a 40 N force
-    threshold); a single heel FSR fires on heel loading, not first contact, and in hemiparetic
-    gait the heel often lands late or flat-footed. We therefore take a conservative
-    model: a late bias of ``bias_ms`` (15 ms) on every event, a per-donning bias of
-    sd ``donning_sd_ms`` (10 ms: placement of the sensor under the heel), white
-    jitter of sd ``jitter_sd_ms`` (10 ms), and the 100 Hz sampling of the bus
-    (events fall on ticks). Constructor arguments; deterministic from ``seed``.
+    threshold); footswitches against a force plate, 2.4 +- 2.1 ms in able-bodied
+    walkers (Hanlon & Anderson 2009, Gait Posture 30:523-527). A single heel FSR fires on
+    heel loading, not first contact, and in hemiparetic gait the heel often lands late
+    or flat-footed. We therefore take a conservative model: a late bias of ``bias_ms``
+    (15 ms) on every event, a per-donning bias of sd ``donning_sd_ms`` (10 ms: the
+    placement of the sensor under the heel stays for the donning, so its error is
+    shared by every event of it), white jitter of sd ``jitter_sd_ms`` (10 ms), and the
+    100 Hz sampling of the bus (events fall on ticks). The error is not clipped: a
+    force plate's 40 N threshold also lags first contact, and Blades et al. report
+    signed errors either way. Constructor arguments; deterministic from ``seed``.
     """
 
     def __init__(
@@ -832,6 +867,9 @@ class FootswitchModel:
         donning_sd_ms: float = 10.0,
         rate_hz: float = 100.0,
     ) -> None:
+        values = (bias_ms, jitter_sd_ms, donning_sd_ms, rate_hz)
+        if not all(math.isfinite(v) for v in values):
+            raise ValueError(f"footswitch settings must be finite, got {values}")
         if min(jitter_sd_ms, donning_sd_ms) < 0 or not rate_hz > 0:
             raise ValueError("jitter_sd_ms and donning_sd_ms must be >= 0 and rate_hz > 0")
         if abs(bias_ms) > 200:
@@ -844,9 +882,32 @@ class FootswitchModel:
     def events(self, truth: NDArray[np.integer], n: int, seed: int) -> IntArray:
         """Switch events (sample indices, sorted, unique, inside [0, n)) for true strikes."""
         rng = np.random.default_rng([seed, 0xF5])
-        tru = np.asarray(truth, dtype=np.int64)
-        bias = self.bias_ms + self.donning_sd_ms * rng.standard_normal()
-        err_ms = bias + self.jitter_sd_ms * rng.standard_normal(len(tru))
-        ev = tru + np.round(err_ms * self.rate_hz / 1000.0).astype(np.int64)
-        ev = np.unique(ev[(ev >= 0) & (ev < n)])
-        return ev.astype(np.int64)
+        return self._place(truth, self._donning_bias_ms(rng), rng, n)
+
+    def contacts(
+        self,
+        strikes: NDArray[np.integer],
+        heel_offs: NDArray[np.floating],
+        n: int,
+        seed: int,
+        foot: int,
+    ) -> tuple[IntArray, IntArray]:
+        """One foot's switch closing (contact on, from the true heel strikes) and
+        opening (contact off, from heel rise), sample indices inside [0, n): one donning,
+        so one bias for both. The opening's timing error is taken as the closing's (an
+        assumption: the studies timed initial contact only)."""
+        rng = np.random.default_rng([seed, 0xF5, 1 + foot])
+        bias = self._donning_bias_ms(rng)
+        return self._place(strikes, bias, rng, n), self._place(heel_offs, bias, rng, n)
+
+    def _donning_bias_ms(self, rng: np.random.Generator) -> float:
+        return self.bias_ms + self.donning_sd_ms * float(rng.standard_normal())
+
+    def _place(
+        self, times: NDArray[Any], bias_ms: float, rng: np.random.Generator, n: int
+    ) -> IntArray:
+        """Each time on its nearest sample, plus the bias and its own jitter in samples."""
+        t = np.rint(np.asarray(times, dtype=np.float64)).astype(np.int64)
+        err_ms = bias_ms + self.jitter_sd_ms * rng.standard_normal(len(t))
+        ev = t + np.round(err_ms * self.rate_hz / 1000.0).astype(np.int64)
+        return np.unique(ev[(ev >= 0) & (ev < n)]).astype(np.int64)

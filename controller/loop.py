@@ -28,7 +28,6 @@ import math
 import queue
 import sys
 import time
-from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -36,6 +35,7 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
+from controller import topics
 from controller.canary import DeadlineWaiter
 from controller.config import Config
 from controller.estimator.frozen import FrozenTCN
@@ -51,6 +51,7 @@ from controller.messages import (
     UpdateReport,
 )
 from controller.safety import InputGuard, InputLimits, InputStatus, TorqueGuard
+from controller.schedule import AdaptationSchedule
 from controller.spec import TrialSpec
 from controller.stats import LabelPhaseError, LoopStats
 from controller.summary import TrialSummary
@@ -185,8 +186,8 @@ def fill_short_gaps(window: FloatArray, max_gap: int) -> FloatArray:
     return out
 
 
-def _bin_json(b: BinInfo) -> dict[str, Any]:
-    return {"key": list(b.key), "latent": list(b.latent), "rmse_pct": b.rmse_pct}
+def _replay_bin(b: BinInfo) -> topics.ReplayBin:
+    return topics.ReplayBin(key=list(b.key), latent=list(b.latent), rmse_pct=b.rmse_pct)
 
 
 class ControlLoop:
@@ -257,11 +258,9 @@ class ControlLoop:
         self._features = np.full(
             (2, self.history.capacity, self.estimators[0].model.channels), np.nan, dtype=np.float32
         )
-        self.strikes: list[deque[int]] = [deque(maxlen=4) for _ in SIDES]
-        # Per side: (tick all labels are known, detections, labels) of an update waiting
-        # for its last label's samples.
-        self._pending: list[tuple[int, list[int], list[int]] | None] = [None, None]
-        self.strike_count = [0, 0]
+        # Per side: which heel strike triggers an update, what it carries, when it leaves
+        # (the offline evaluation walks the same schedule).
+        self.schedule = [AdaptationSchedule.from_config(cfg.adaptation) for _ in SIDES]
         self.phase = [math.nan, math.nan]
         self.tick = 0
         # statistics
@@ -274,6 +273,11 @@ class ControlLoop:
         self.rejected_updates = 0
         self.dropped_jobs = 0
         self.fault: str | None = None
+
+    @property
+    def strike_count(self) -> list[int]:
+        """Heel strikes counted so far, per side."""
+        return [sched.count for sched in self.schedule]
 
     @property
     def log(self) -> list[str]:
@@ -397,29 +401,25 @@ class ControlLoop:
         return reading.heel_strikes
 
     def _on_heel_strike(self, side: int, now_s: float) -> None:
-        self.strikes[side].append(self.tick)
-        self.strike_count[side] += 1
-        if self.spec.label_offset_fraction is None and len(self.strikes[side]) >= 2:
+        schedule = self.schedule[side]
+        due = schedule.heel_strike(self.tick)
+        cycle = schedule.last_cycle()
+        if self.spec.label_offset_fraction is None and cycle is not None:
             # The heel strikes are the labels here (refined ones are scored when sent).
-            self.label_error.cycle(side, self.strikes[side][-2], self.tick, self.tick)
-        every = self.cfg.adaptation.trigger_every_heel_strikes
-        ncyc = self.cfg.adaptation.cycles_per_update
-        if not self.spec.adapt or self.adapt_jobs is None or self.strike_count[side] % every:
+            self.label_error.cycle(side, cycle[0], self.tick, self.tick)
+        if not self.spec.adapt or self.adapt_jobs is None or due is None:
             return
-        if len(self.strikes[side]) < ncyc + 1:
-            return
-        bounds = list(self.strikes[side])[-(ncyc + 1) :]
         if self.spec.label_offset_fraction is not None:
-            refined = self._refine_labels(side, bounds)
+            refined = self._refine_labels(side, list(due.detections))
             if refined is None:
                 self._log("info", f"{SIDES[side]}: skipped an update (labels not refined)")
                 return
             labels, ready = refined
             # Sent once its last label (and, fused, the other hip's samples it needs) has
             # passed; fused labels are computed again then, on those samples.
-            self._pending[side] = (ready, bounds, labels)
+            schedule.hold(due, labels, ready)
             return
-        self._send_job(side, bounds)
+        self._send_job(side, list(due.labels))
 
     def _refine_labels(self, side: int, detections: list[int]) -> tuple[list[int], int] | None:
         """Backward labels for kinematic heel strikes, timed non-causally over the
@@ -453,17 +453,17 @@ class ControlLoop:
 
     def _send_pending(self) -> None:
         for side in range(2):
-            pending = self._pending[side]
-            if pending is not None and self.tick >= pending[0]:
-                self._pending[side] = None
-                labels = pending[2]
-                if self.spec.label_contra_fusion is not None:
-                    final = self._refine_labels(side, pending[1])
-                    if final is None or final[1] > self.tick:
-                        self._log("info", f"{SIDES[side]}: skipped an update (labels not refined)")
-                        continue
-                    labels = final[0]
-                self._send_job(side, labels)
+            due = self.schedule[side].due(self.tick)
+            if due is None:
+                continue
+            labels = list(due.labels)
+            if self.spec.label_contra_fusion is not None:
+                final = self._refine_labels(side, list(due.detections))
+                if final is None or final[1] > self.tick:
+                    self._log("info", f"{SIDES[side]}: skipped an update (labels not refined)")
+                    continue
+                labels = final[0]
+            self._send_job(side, labels)
 
     def _send_job(self, side: int, bounds: list[int]) -> None:
         """The last cycles of ``side`` between heel-strike ticks ``bounds`` (with 1 s of
@@ -536,24 +536,25 @@ class ControlLoop:
                 current_latent=res.current_latent,
             )
         )
-        if self.recorder is None:
-            return
-        self.recorder.record(
-            "/adaptation/update",
-            {
-                "side": SIDES[side],
-                "latency_ms": latency,
-                "bins": res.bins,
-                "replayed": list(res.replayed),
-                "compute_ms": res.compute_ms,
-                "accepted": res.accepted,
-                "loss": res.loss,
-            },
+        self._emit(
+            topics.AdaptationUpdate(
+                side=SIDES[side],
+                latency_ms=latency,
+                bins=res.bins,
+                replayed=list(res.replayed),
+                compute_ms=res.compute_ms,
+                accepted=res.accepted,
+                loss=res.loss,
+            )
         )
-        self.recorder.record(
-            "/replay/bins",
-            {"side": SIDES[side], "bins": [_bin_json(b) for b in res.bin_table]},
+        self._emit(
+            topics.ReplayBins(side=SIDES[side], bins=[_replay_bin(b) for b in res.bin_table])
         )
+
+    def _emit(self, message: topics.Message, log_time_ns: int | None = None) -> None:
+        """Record ``message`` on its topic (its type declares the channel's schema)."""
+        if self.recorder is not None:
+            self.recorder.record(message.TOPIC, message.payload(), log_time_ns)
 
     def fault_from_outside(self, why: str) -> None:
         """Another thread (the runaway guard) ends the loop: torque latched at zero, the
@@ -569,8 +570,7 @@ class ControlLoop:
 
     def _log(self, level: str, message: str) -> None:
         self.stats.log.append(f"{level}: {message}")
-        if self.recorder is not None:
-            self.recorder.record("/log", {"level": level, "message": message})
+        self._emit(topics.Log(level=level, message=message))
 
     def _record(
         self,
@@ -587,40 +587,27 @@ class ControlLoop:
                 abs((self.phase[1] - truth[1] + 50.0) % 100.0 - 50.0),
             )
         self._telemetry(reading, cmd)
-        rec = self.recorder
-        if rec is None:
+        if self.recorder is None:
             return
-        rec.record(
-            "/hip/angles",
-            {"left_deg": reading.hip_deg[0], "right_deg": reading.hip_deg[1]},
-            sent_ns,
-        )
-        rec.record(
-            "/phase/estimate", {"left_pct": self.phase[0], "right_pct": self.phase[1]}, sent_ns
-        )
-        rec.record(
-            "/torque/command",
-            {
-                "left_nm": cmd[0],
-                "right_nm": cmd[1],
-                "left_applied_nm": reading.applied_torque_nm[0],
-                "right_applied_nm": reading.applied_torque_nm[1],
-            },
+        self._emit(topics.HipAngles(reading.hip_deg[0], reading.hip_deg[1]), sent_ns)
+        self._emit(topics.PhaseEstimate(self.phase[0], self.phase[1]), sent_ns)
+        self._emit(
+            topics.TorqueCommand(
+                cmd[0],
+                cmd[1],
+                left_applied_nm=reading.applied_torque_nm[0],
+                right_applied_nm=reading.applied_torque_nm[1],
+            ),
             sent_ns,
         )
         for s in range(2):
             if strikes[s]:
-                rec.record(
-                    "/gait/events",
-                    {"side": SIDES[s], "kind": "heel_strike", "source": self.spec.heel_strikes},
+                self._emit(
+                    topics.GaitEvent(SIDES[s], "heel_strike", source=self.spec.heel_strikes),
                     sent_ns,
                 )
         if truth is not None:
-            rec.record(
-                "/sim/truth",
-                {"left_phase_pct": truth[0], "right_phase_pct": truth[1]},
-                sent_ns,
-            )
+            self._emit(topics.SimTruth(truth[0], truth[1]), sent_ns)
 
     def _telemetry(self, reading: Reading, cmd: tuple[float, ...]) -> None:
         """Batch samples and offer them to the dashboard at 20 Hz, never waiting."""
@@ -717,7 +704,7 @@ class ControlLoop:
                 else:
                     k += 1
                 if self.recorder is not None and self.tick % round(self.rate_hz) == 0:
-                    self.recorder.record("/loop/stats", self._loop_stats())
+                    self._emit(topics.LoopStats.of(self._loop_stats()))
         except KeyboardInterrupt:
             interrupted = True
             self._log("info", "interrupted: fading torque to zero")
@@ -782,16 +769,7 @@ class ControlLoop:
         """Send outside a tick (fade, E-STOP) and record it: the file shows the stop."""
         self._check_gap()
         self.exo.send(cmd)
-        if self.recorder is not None:
-            self.recorder.record(
-                "/torque/command",
-                {
-                    "left_nm": cmd[0],
-                    "right_nm": cmd[1],
-                    "left_applied_nm": math.nan,
-                    "right_applied_nm": math.nan,
-                },
-            )
+        self._emit(topics.TorqueCommand(cmd[0], cmd[1], math.nan, math.nan))
 
     def _loop_stats(self) -> dict[str, Any]:
         return {

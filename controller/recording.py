@@ -45,7 +45,7 @@ from dataclasses import dataclass, field
 from importlib import metadata as importlib_metadata
 from pathlib import Path
 from types import MappingProxyType, TracebackType
-from typing import Any, Final, Literal
+from typing import Any, BinaryIO, Final, Literal
 
 import lz4.frame
 import zstandard
@@ -66,6 +66,8 @@ from mcap.records import (
 )
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
+
+from controller import topics
 
 __all__ = [
     "METADATA_KEYS",
@@ -155,176 +157,27 @@ def release_reserve(directory: Path) -> bool:
 
 @dataclass(frozen=True)
 class TopicSpec:
-    """One channel of a recording: its JSON schema and the keys a payload must carry."""
+    """One channel of a recording: its message type, JSON schema and required keys."""
 
-    schema_name: str
-    schema: Mapping[str, Any]
+    message: type[topics.Message]
+
+    @property
+    def schema_name(self) -> str:
+        return topics.schema_name(self.message)
+
+    @property
+    def schema(self) -> Mapping[str, Any]:
+        return MappingProxyType(topics.json_schema(self.message))
 
     @property
     def required(self) -> tuple[str, ...]:
         return tuple(self.schema.get("required", ()))
 
 
-def _number(description: str) -> dict[str, Any]:
-    # "null" because non-finite floats are written as null (JSON has no NaN).
-    return {"type": ["number", "null"], "description": description}
-
-
-def _integer(description: str) -> dict[str, Any]:
-    return {"type": "integer", "description": description}
-
-
-def _string(description: str, enum: tuple[str, ...] | None = None) -> dict[str, Any]:
-    spec: dict[str, Any] = {"type": "string", "description": description}
-    if enum is not None:
-        spec["enum"] = list(enum)
-    return spec
-
-
-_SIDE = _string("Which leg.", ("left", "right"))
-
-
-def _topic(
-    name: str, description: str, properties: dict[str, Any], required: tuple[str, ...]
-) -> TopicSpec:
-    return TopicSpec(
-        schema_name=f"hipexo.{name}",
-        schema=MappingProxyType(
-            {
-                "$schema": "https://json-schema.org/draft/2020-12/schema",
-                "title": f"hipexo.{name}",
-                "description": description,
-                "type": "object",
-                "properties": properties,
-                "required": list(required),
-                # Producers may add fields (e.g. diagnostics) without a schema change;
-                # the required ones are checked by the writer.
-                "additionalProperties": True,
-            }
-        ),
-    )
-
-
-#: Every topic a recording may hold, with its JSON schema: the one table of channels.
+#: Every topic a recording may hold, with its message type (:mod:`controller.topics`,
+#: where each is declared once): the one table of channels.
 TOPICS: Final[Mapping[str, TopicSpec]] = MappingProxyType(
-    {
-        "/hip/angles": _topic(
-            "HipAngles",
-            "Hip flexion angles read from the encoders this tick.",
-            {
-                "left_deg": _number("Left hip angle, degrees, flexion positive."),
-                "right_deg": _number("Right hip angle, degrees, flexion positive."),
-            },
-            ("left_deg", "right_deg"),
-        ),
-        "/gait/events": _topic(
-            "GaitEvent",
-            "A gait event of one leg.",
-            {
-                "side": _SIDE,
-                "kind": _string("Event kind, e.g. heel_strike or toe_off."),
-                "source": _string("Where it came from: force-plate, kinematic or sim."),
-            },
-            ("side", "kind"),
-        ),
-        "/phase/estimate": _topic(
-            "PhaseEstimate",
-            "Gait phase estimated by the controller, 0-100 % from heel strike.",
-            {
-                "left_pct": _number("Left gait phase, percent."),
-                "right_pct": _number("Right gait phase, percent."),
-                "left_held": {"type": "boolean", "description": "Zero-order hold (late)."},
-                "right_held": {"type": "boolean", "description": "Zero-order hold (late)."},
-            },
-            ("left_pct", "right_pct"),
-        ),
-        "/torque/command": _topic(
-            "TorqueCommand",
-            "Torque sent to the motors, after the safety envelope.",
-            {
-                "left_nm": _number("Left hip torque command, N*m."),
-                "right_nm": _number("Right hip torque command, N*m."),
-            },
-            ("left_nm", "right_nm"),
-        ),
-        "/adaptation/update": _topic(
-            "AdaptationUpdate",
-            "One online update of a side's estimator head.",
-            {
-                "side": _SIDE,
-                "latency_ms": _number("End to end, trigger in the loop to weights in use."),
-                "bins": _integer("Bins in the gait-manifold replay buffer."),
-                "replayed": _integer("Bins replayed in this update."),
-                "loss": _number("Training loss of the update."),
-                "accepted": {"type": "boolean", "description": "False: non-finite, rejected."},
-            },
-            ("side", "latency_ms", "bins", "replayed"),
-        ),
-        "/replay/bins": _topic(
-            "ReplayBins",
-            "The replay buffer of one side after an update.",
-            {
-                "side": _SIDE,
-                "bins": {
-                    "type": "array",
-                    "items": {
-                        "type": "object",
-                        "properties": {
-                            "key": {
-                                "type": "array",
-                                "items": {"type": "integer"},
-                                "minItems": 3,
-                                "maxItems": 3,
-                                "description": "Grid key, floor(latent / grid interval).",
-                            },
-                            "latent": {
-                                "type": "array",
-                                "items": {"type": ["number", "null"]},
-                                "minItems": 3,
-                                "maxItems": 3,
-                                "description": "PC1, PC2, cycle duration.",
-                            },
-                            "rmse_pct": _number("Current phase RMSE on the bin, percent."),
-                        },
-                        "required": ["key", "latent", "rmse_pct"],
-                        "additionalProperties": True,
-                    },
-                },
-            },
-            ("side", "bins"),
-        ),
-        "/loop/stats": _topic(
-            "LoopStats",
-            "Control-loop timing statistics.",
-            {
-                "ticks": _integer("Ticks since the trial started."),
-                "missed_deadlines": _integer("Ticks that ended after their deadline."),
-                "period_ms": _number("Measured tick period, ms."),
-                "compute_ms": _number("Compute time of the tick, ms."),
-                "recorder_dropped": _integer("Messages the recorder dropped so far."),
-            },
-            ("ticks", "missed_deadlines", "period_ms", "compute_ms"),
-        ),
-        "/log": _topic(
-            "Log",
-            "A log line worth keeping with the trial (faults, state changes).",
-            {
-                "level": _string("Severity.", ("debug", "info", "warning", "error", "critical")),
-                "message": _string("Human-readable text."),
-                "source": _string("Component that logged it."),
-            },
-            ("level", "message"),
-        ),
-        "/sim/truth": _topic(
-            "SimTruth",
-            "Simulator ground truth (simulation only).",
-            {
-                "left_phase_pct": _number("True left gait phase, percent."),
-                "right_phase_pct": _number("True right gait phase, percent."),
-            },
-            ("left_phase_pct", "right_phase_pct"),
-        ),
-    }
+    {m.TOPIC: TopicSpec(m) for m in topics.MESSAGES}
 )
 
 
@@ -391,13 +244,14 @@ def _jsonable(value: Any) -> Any:
 
 
 def _encode(spec: TopicSpec, payload: Any) -> bytes:
+    """The payload as its channel's JSON, checked against the channel's message type."""
     if not isinstance(payload, Mapping):
         raise TypeError(f"payload must be a mapping, got {type(payload).__name__}")
-    missing = [key for key in spec.required if key not in payload]
-    if missing:
-        raise ValueError(f"{spec.schema_name} payload lacks {missing}")
-    text = json.dumps(_jsonable(payload), allow_nan=False, separators=(",", ":"))
-    return text.encode()
+    plain = _jsonable(payload)
+    why = topics.check_payload(spec.message, plain)
+    if why is not None:
+        raise ValueError(f"{spec.schema_name} payload does not fit its schema: {why}")
+    return json.dumps(plain, allow_nan=False, separators=(",", ":")).encode()
 
 
 def part_path(path: str | os.PathLike[str]) -> Path:
@@ -1134,6 +988,81 @@ def _describe(exc: BaseException) -> str:
     return f"{name}: {exc}" if str(exc) else name
 
 
+@dataclass
+class _Scan:
+    """How far a recording reads whole, record by record (:func:`_copy_whole`)."""
+
+    copier: _Copier | None = None  # made once the input's header is known
+    good_end: int = 0  # end of the last record that was read whole
+    data_complete: bool = False
+    finished: bool = False
+    stopped_by: str | None = None
+
+
+def _copy_whole(file: BinaryIO, size: int, writer: Writer) -> _Scan:
+    """Copy every record of ``file`` (past its magic) that decodes whole into ``writer``,
+    up to the first that does not: the cut."""
+    scan = _Scan(good_end=len(_MAGIC))
+    reader = StreamReader(file, emit_chunks=True, record_size_limit=size).records
+    while True:
+        try:
+            record = next(reader, None)
+            if record is None:
+                break
+            if isinstance(record, Header):
+                writer.start(profile=record.profile, library=record.library)
+                scan.copier = _Copier(writer)
+                scan.good_end = file.tell()
+                continue
+            if scan.copier is None:
+                raise ValueError("no header record")
+            if isinstance(record, Chunk):
+                # Decoded whole before anything is copied: a bad chunk adds nothing.
+                for inner in _chunk_records(record):
+                    scan.copier.add(inner)
+            elif isinstance(record, DataEnd):
+                scan.data_complete = True
+            elif not scan.data_complete:
+                # After DataEnd only the summary follows: indexes and repeats.
+                scan.copier.add(record)
+            scan.good_end = file.tell()
+            if isinstance(record, Footer):
+                next(reader, None)  # reads the closing magic, or fails on a cut
+                scan.good_end = file.tell()
+                scan.finished = scan.good_end == size
+                break
+        except OSError:
+            raise  # a failing disk is not a cut in the file
+        except Exception as exc:
+            # The decoder fails in many ways at a cut (EndOfFile, struct.error,
+            # zstd/lz4 errors, a CRC mismatch): all of them mean "the cut is here".
+            scan.stopped_by = _describe(exc)
+            break
+    return scan
+
+
+def _recovered_path(src: Path, path_out: str | os.PathLike[str] | None) -> Path:
+    if path_out is not None:
+        return Path(path_out)
+    if src.name.endswith(_PART_SUFFIX):
+        return src.with_name(src.name[: -len(_PART_SUFFIX)])
+    return src
+
+
+def _place_recovered(src: Path, dst: Path, tmp: Path, was_valid: bool) -> None:
+    """The rewrite ``tmp`` to its final name ``dst``; a valid input is kept instead."""
+    if was_valid:
+        # Keep a valid file byte for byte (its indexes, everything) rather than the rewrite.
+        if dst == src:
+            tmp.unlink()
+        else:
+            shutil.copyfile(src, tmp)
+            os.replace(tmp, dst)
+    else:
+        os.replace(tmp, dst)
+        _fsync_dir(dst.parent)
+
+
 def recover(
     path_in: str | os.PathLike[str], path_out: str | os.PathLike[str] | None = None
 ) -> RecoveryReport:
@@ -1152,12 +1081,7 @@ def recover(
     Raises ValueError if the input is not an MCAP file at all.
     """
     src = Path(path_in)
-    if path_out is not None:
-        dst = Path(path_out)
-    elif src.name.endswith(_PART_SUFFIX):
-        dst = src.with_name(src.name[: -len(_PART_SUFFIX)])
-    else:
-        dst = src
+    dst = _recovered_path(src, path_out)
     size = src.stat().st_size
     tmp = dst.with_name(dst.name + ".recovering")
 
@@ -1170,58 +1094,18 @@ def recover(
             raise ValueError(f"{src} is not an MCAP file")
         file.seek(0)
         writer = Writer(out, compression=CompressionType.ZSTD)
-        copier: _Copier | None = None  # made once the input's header is known
-        good_end = 0  # end of the last record that was read whole
-        data_complete = False
-        finished = False
-        stopped_by: str | None = None
-        if len(head) == len(_MAGIC):
-            good_end = len(_MAGIC)
-            reader = StreamReader(file, emit_chunks=True, record_size_limit=size).records
-            while True:
-                try:
-                    record = next(reader, None)
-                    if record is None:
-                        break
-                    if isinstance(record, Header):
-                        writer.start(profile=record.profile, library=record.library)
-                        copier = _Copier(writer)
-                        good_end = file.tell()
-                        continue
-                    if copier is None:
-                        raise ValueError("no header record")
-                    if isinstance(record, Chunk):
-                        # Decoded whole before anything is copied: a bad chunk adds nothing.
-                        for inner in _chunk_records(record):
-                            copier.add(inner)
-                    elif isinstance(record, DataEnd):
-                        data_complete = True
-                    elif not data_complete:
-                        # After DataEnd only the summary follows: indexes and repeats.
-                        copier.add(record)
-                    good_end = file.tell()
-                    if isinstance(record, Footer):
-                        next(reader, None)  # reads the closing magic, or fails on a cut
-                        good_end = file.tell()
-                        finished = good_end == size
-                        break
-                except OSError:
-                    raise  # a failing disk is not a cut in the file
-                except Exception as exc:
-                    # The decoder fails in many ways at a cut (EndOfFile, struct.error,
-                    # zstd/lz4 errors, a CRC mismatch): all of them mean "the cut is here".
-                    stopped_by = _describe(exc)
-                    break
+        scan = _copy_whole(file, size, writer) if len(head) == len(_MAGIC) else _Scan()
+        copier = scan.copier
         if copier is None:
             writer.start(profile=_PROFILE, library=_LIBRARY)
             copier = _Copier(writer)
         salvaged = 0
-        if not data_complete:
-            file.seek(good_end)
+        if not scan.data_complete:
+            file.seek(scan.good_end)
             for record in _partial_chunk_records(file.read()):
                 salvaged += copier.add(record)
-        bytes_lost = size - good_end
-        was_valid = finished and data_complete and stopped_by is None
+        bytes_lost = size - scan.good_end
+        was_valid = scan.finished and scan.data_complete and scan.stopped_by is None
         if not was_valid:
             writer.add_metadata(
                 RECOVERY_METADATA_NAME,
@@ -1230,7 +1114,7 @@ def recover(
                     "bytes_in": str(size),
                     "bytes_lost": str(bytes_lost),
                     "salvaged_messages": str(salvaged),
-                    "stopped_by": stopped_by or "",
+                    "stopped_by": scan.stopped_by or "",
                     "recovered_at_ns": str(time.time_ns()),
                 },
             )
@@ -1238,16 +1122,7 @@ def recover(
             out.flush()
             os.fsync(out.fileno())
 
-    if was_valid:
-        # Keep a valid file byte for byte (its indexes, everything) rather than the rewrite.
-        if dst == src:
-            tmp.unlink()
-        else:
-            shutil.copyfile(src, tmp)
-            os.replace(tmp, dst)
-    else:
-        os.replace(tmp, dst)
-        _fsync_dir(dst.parent)
+    _place_recovered(src, dst, tmp, was_valid)
     return RecoveryReport(
         path_in=src,
         path_out=dst,
@@ -1255,8 +1130,8 @@ def recover(
         messages=dict(copier.messages),
         bytes_in=size,
         bytes_lost=bytes_lost,
-        data_complete=data_complete,
+        data_complete=scan.data_complete,
         salvaged=salvaged,
         metadata_records=copier.metadata_records,
-        stopped_by=stopped_by,
+        stopped_by=scan.stopped_by,
     )
