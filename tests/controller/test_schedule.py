@@ -13,10 +13,12 @@ from controller.estimator.tcn import TCN
 from controller.evaluation import heel_strike_labels, scheduled_updates
 from controller.gait_events import KinematicHeelStrikeDetector, load_heel_strike_offset
 from controller.loop import ControlLoop, LoopSpec, Reading
-from controller.messages import AdaptationJob
+from controller.messages import AdaptationJob, HeelStrikeSource
 from controller.recording import Recorder, read_recording, trial_metadata
 from controller.schedule import AdaptationSchedule, Due
 from controller.sim import gait
+from controller.spec import TrialSpec
+from controller.tasks import Task
 from controller.torque import TorqueProfiles
 
 MODELS = REPO_ROOT / "configs" / "models"
@@ -79,6 +81,7 @@ def _recorded_trial(
     path: Path, rec: gait.GaitRecording, **spec: object
 ) -> tuple[list[AdaptationJob], dict[str, list[tuple[int, dict]]]]:
     """Run the loop over ``rec`` into an MCAP file; the jobs it sent and the file."""
+    source = spec.pop("heel_strikes", "force-plate")
     cfg = load_config()
     profiles = TorqueProfiles.load(
         cfg.resolve(cfg.paths.torque_profiles_dir), cfg.control.torque_limit_nm
@@ -89,7 +92,12 @@ def _recorded_trial(
     with _TickRecorder(path, meta) as recorder:
         loop = ControlLoop(
             cfg,
-            LoopSpec("LG", 1.0, len(rec) / 100.0, task_label="LG", **spec),  # type: ignore[arg-type]
+            LoopSpec(
+                TrialSpec(Task.LG, 1.0, heel_strikes=HeelStrikeSource.parse(str(source))),
+                len(rec) / 100.0,
+                task_label="LG",
+                **spec,  # type: ignore[arg-type]
+            ),
             _Exo(rec),
             models,
             profiles,
