@@ -37,6 +37,7 @@ from controller.config import CanConfig, Config
 from controller.devices import describe_bus
 from controller.estimator.frozen import FrozenTCN, load_frozen_models
 from controller.exo import CanExoskeleton
+from controller.faults import FaultKind
 from controller.gait_events import ContraFusion, KinematicHeelStrikeDetector
 from controller.hardware.bringup import open_bus
 from controller.hardware.continuity import BusKeeper, PositionContinuity
@@ -183,7 +184,15 @@ def serve_controller(
             log.exception("trial %s failed to run", plan.trial_id)
             events.put(WorkerError("controller", str(exc), plan.trial_id))
             continue
-        events.put(TrialEnded(plan.trial_id, summary, summary.get("fault")))
+        kind = summary.get("fault_kind")
+        events.put(
+            TrialEnded(
+                plan.trial_id,
+                summary,
+                summary.get("fault"),
+                FaultKind(kind) if kind is not None else None,
+            )
+        )
 
 
 def run_plan(
@@ -311,6 +320,7 @@ def run_plan(
             else:
                 summary = loop.summary()
                 summary["fault"] = "e-stop"
+                summary["fault_kind"] = FaultKind.ESTOP.value
                 summary["never_enabled"] = True
         finally:
             done.set()
@@ -336,6 +346,7 @@ def run_plan(
     if failure and not summary.get("fault"):
         # The loop had ended when the disk failed (its last flush, the footer).
         summary["fault"] = f"storage: the recording could not be written ({failure})"
+        summary["fault_kind"] = FaultKind.STORAGE.value
     summary["unknown_frames_seen"] = exo.unknown_frames
     summary["unknown_frames"] = exo.unknown_frames_by_id()
     summary["posture_checked"] = exo.posture_checked

@@ -24,6 +24,8 @@ class FaultKind(enum.StrEnum):
     MOTOR = "motor"
     #: An encoder's input was unusable for longer than the loop tolerates.
     ENCODER = "encoder"
+    #: A frame on a sensor's id that is not a valid sensor frame.
+    SENSOR = "sensor"
     #: The loop's commands stopped for longer than ``[control] stall_fault_s``.
     CONTROLLER_STALL = "controller_stall"
     #: The recording could not be written (disk full, I/O error).
@@ -45,11 +47,28 @@ class FaultKind(enum.StrEnum):
     #: Anything the runtime cannot name more precisely.
     OTHER = "other"
 
+    @classmethod
+    def of_bus(cls, token: str) -> FaultKind:
+        """The kind of a bus fault, by its :class:`~controller.hardware.bus_faults.BusFault`
+        value (the exoskeleton reports ``"<value>: <detail>"``)."""
+        return _BUS.get(token, cls.MOTOR)
+
     @property
     def ends_trial(self) -> bool:
         """True for the kinds that end the trial they happen in."""
         return self not in _ONGOING
 
+
+#: Bus faults by their value; every other one is about a motor.
+_BUS = {
+    "bus_off": FaultKind.BUS_LOST,
+    "controller_passive": FaultKind.BUS_LOST,
+    "no_ack": FaultKind.BUS_LOST,
+    "send_failed": FaultKind.BUS_LOST,
+    "receive_failed": FaultKind.BUS_LOST,
+    "bus_lost": FaultKind.BUS_LOST,
+    "malformed_sensor_frame": FaultKind.SENSOR,
+}
 
 _ONGOING = frozenset({FaultKind.ADAPTATION_EXITED, FaultKind.MOTOR_WATCHDOG, FaultKind.COMMAND_GAP})
 

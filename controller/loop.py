@@ -40,6 +40,7 @@ from controller.canary import DeadlineWaiter
 from controller.config import Config
 from controller.estimator.frozen import FrozenTCN
 from controller.estimator.runtime import StreamingEstimator
+from controller.faults import FaultKind
 from controller.gait_events import ContraFusion, refine_heel_strikes
 from controller.messages import (
     TELEMETRY_DTYPE,
@@ -273,6 +274,7 @@ class ControlLoop:
         self.rejected_updates = 0
         self.dropped_jobs = 0
         self.fault: str | None = None
+        self.fault_kind: FaultKind | None = None
 
     @property
     def strike_count(self) -> list[int]:
@@ -323,10 +325,10 @@ class ControlLoop:
         wanted = self.profiles.torque_nm(self.spec.task, self.spec.speed_mps, np.array(self.phase))
         for s in range(2):
             if self.inputs[s].faulted and not self.torque[s].faulted:
-                self._set_fault(f"{SIDES[s]} encoder input bad for too long")
+                self._set_fault(FaultKind.ENCODER, f"{SIDES[s]} encoder input bad for too long")
         if reading.faults:
             for f in reading.faults:
-                self._set_fault(f)
+                self._set_fault(FaultKind.of_bus(f.split(":", 1)[0]), f)
         if not self.spec.assist:
             wanted = np.zeros(2)  # transparent: estimate and adapt, never assist
         self._check_gap()
@@ -363,9 +365,10 @@ class ControlLoop:
         gap_ms = gap_s * 1e3
         if gap_s > self.stall_fault_s:
             self._set_fault(
+                FaultKind.CONTROLLER_STALL,
                 f"controller_stall: no command for {gap_ms:.0f} ms "
                 f"(more than [control] stall_fault_s = {self.stall_fault_s * 1e3:.0f} ms; "
-                f"{self._where_stalled(now)})"
+                f"{self._where_stalled(now)})",
             )
         else:
             self._log(
@@ -556,16 +559,16 @@ class ControlLoop:
         if self.recorder is not None:
             self.recorder.record(message.TOPIC, message.payload(), log_time_ns)
 
-    def fault_from_outside(self, why: str) -> None:
+    def fault_from_outside(self, why: str, kind: FaultKind = FaultKind.RUNAWAY) -> None:
         """Another thread (the runaway guard) ends the loop: torque latched at zero, the
         loop ends at its next tick with ``why`` as its fault."""
-        self._set_fault(why)
+        self._set_fault(kind, why)
 
-    def _set_fault(self, why: str) -> None:
+    def _set_fault(self, kind: FaultKind, why: str) -> None:
         for g in self.torque:
             g.latch_fault()
         if self.fault is None:
-            self.fault = why
+            self.fault, self.fault_kind = why, kind
             self._log("error", f"fault: {why}; torque zero")
 
     def _log(self, level: str, message: str) -> None:
@@ -739,13 +742,14 @@ class ControlLoop:
         failure = getattr(self.recorder, "failure", None)
         if failure and self.fault is None:
             self.fault = f"storage: the recording could not be written ({failure})"
+            self.fault_kind = FaultKind.STORAGE
             self.stats.log.append(f"error: fault: {self.fault}; torque fades to zero")
 
     def _estopped(self) -> bool:
         """E-STOP: latch zero torque and send it now."""
         if self.estop is None or not self.estop.is_set():
             return False
-        self._set_fault("e-stop")
+        self._set_fault(FaultKind.ESTOP, "e-stop")
         self._send_recorded((0.0, 0.0))
         return True
 
@@ -817,6 +821,7 @@ class ControlLoop:
             "max_abs_torque_nm": round(max(g.max_abs_sent_nm for g in self.torque), 4),
             "torque_limit_nm": self.torque[0].limit_nm,
             "fault": self.fault,
+            "fault_kind": self.fault_kind.value if self.fault_kind is not None else None,
             "log": st["log"],
             "log_dropped": st["log_dropped"],
         }

@@ -29,6 +29,7 @@ from numpy.typing import NDArray
 
 if TYPE_CHECKING:
     from controller.config import CanConfig
+    from controller.faults import FaultKind
     from controller.spec import TrialSpec
     from controller.summary import TrialSummary
 
@@ -294,6 +295,8 @@ class TrialEnded:
     trial_id: int
     summary: TrialSummary
     fault: str | None = None
+    #: The fault's kind: the runtime decides the trial's end by it, never by its text.
+    fault_kind: FaultKind | None = None
 
 
 @dataclass(frozen=True)

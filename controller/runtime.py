@@ -779,7 +779,10 @@ class Runtime:
                 log.error("%s: %s", msg.process, msg.message)
                 if trial is not None and msg.trial_id == trial.plan.trial_id:
                     self._on_trial_ended(
-                        trial, TrialEnded(msg.trial_id, {"error": msg.message}, msg.message)
+                        trial,
+                        TrialEnded(
+                            msg.trial_id, {"error": msg.message}, msg.message, FaultKind.OTHER
+                        ),
                     )
 
     def _on_trial_ended(self, trial: _Trial, msg: TrialEnded, *, died: bool = False) -> None:
@@ -809,7 +812,7 @@ class Runtime:
             estopped = self._estop.is_set() or trial.ending == "estop"
         if estopped:
             state = TrialState.ABORTED
-        elif msg.fault is not None and msg.fault != "e-stop":
+        elif msg.fault is not None and msg.fault_kind is not FaultKind.ESTOP:
             state = TrialState.FAULTED
         else:
             state = TrialState.COMPLETED
@@ -958,17 +961,20 @@ class Runtime:
                         )
                     )
                 if trial is not None and not trial.ended.is_set():
-                    fault = (
-                        f"controller_hung: {hung}; killed"
-                        if hung is not None
-                        else f"controller process exited ({code})"
-                    )
+                    if hung is not None:
+                        kind, fault = FaultKind.CONTROLLER_HUNG, f"controller_hung: {hung}; killed"
+                    else:
+                        kind, fault = (
+                            FaultKind.CONTROLLER_EXITED,
+                            f"controller process exited ({code})",
+                        )
+                    summary: TrialSummary = {
+                        "recording": {"path": trial.plan.out},
+                        "fault": fault,
+                        "fault_kind": kind.value,
+                    }
                     self._on_trial_ended(
-                        trial,
-                        TrialEnded(
-                            trial.plan.trial_id, {"recording": {"path": trial.plan.out}}, fault
-                        ),
-                        died=True,
+                        trial, TrialEnded(trial.plan.trial_id, summary, fault, kind), died=True
                     )
                 try:
                     self._start_controller()

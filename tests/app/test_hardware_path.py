@@ -251,6 +251,7 @@ def test_a_lost_bus_is_named_and_the_device_comes_back(tmp_path: Path) -> None:
             _wait("the trial ends after the bus is lost", ended, 20.0)
             done = c.get(f"/api/trials/{tid}").json()
             assert done["state"] == "faulted" and done["fault"].startswith("bus_lost: "), done
+            assert done["summary"]["fault_kind"] == "bus_lost"
             summary = done["summary"]
             assert summary["loop"]["ticks"] > 200 and summary["loop"]["period_hist"]
             assert summary["unknown_frames"] == {"0x123": 4}

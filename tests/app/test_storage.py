@@ -153,6 +153,7 @@ def test_disk_full_mid_trial_faults_storage_fades_and_stores_the_outcome(
         )
         assert t["state"] == "faulted", t
         assert t["fault"].startswith("storage"), t["fault"]
+        assert t["summary"]["fault_kind"] == "storage"
         assert "No space left" in t["fault"]
         assert t["not_stored"] is None  # in the database, not only in its sidecar
         assert t["summary"]["loop"]["ticks"] > 150  # the outcome, with the loop's statistics

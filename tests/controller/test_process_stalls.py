@@ -178,6 +178,7 @@ def test_a_hung_controller_is_known_killed_replaced_and_its_trial_kept(
     assert result is not None, "the runtime kept waiting on a hung controller"
     assert result.state is TrialState.FAULTED
     assert result.fault is not None and result.fault.startswith("controller_hung"), result.fault
+    assert result.summary["fault_kind"] == "controller_hung"
     assert result.recording is not None and result.recording.exists()
     assert not Path(plan.out + ".part").exists()
     assert len(read_recording(result.recording)["/torque/command"]) > 100  # recovered

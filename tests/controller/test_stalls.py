@@ -133,6 +133,7 @@ def test_a_stall_longer_than_configured_is_the_fault_controller_stall(
     cfg = replace(base, control=replace(base.control, stall_fault_s=0.3))
     _, exo, summary = _run(models, stall_s=0.35, cfg=cfg, at=peak)
     assert re.match(r"controller_stall: no command for 3[56]0 ms", summary["fault"])
+    assert summary["fault_kind"] == "controller_stall"  # routed by its kind, not its text
     assert "300 ms" in summary["fault"]
     sent = np.array(exo.sent)
     assert np.abs(sent[peak - 1]).max() > 2.0
