@@ -18,6 +18,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
+from controller.hardware.motor_models import MOTOR_MODELS, MitLimits, MitRanges, MotorModel
+
 #: Repository root when running from a checkout (configs/ lives beside the packages).
 REPO_ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_CONFIG_PATH = REPO_ROOT / "configs" / "hipexo.toml"
@@ -143,28 +145,9 @@ class CanConfig:
         }
 
 
-@dataclass(frozen=True)
-class FirmwareRanges:
-    """Ranges of the AK80-9 MIT-mode fields for one firmware release (output shaft).
-
-    A wrong range silently scales every command, so they are named per firmware rather
-    than edited in code; see :class:`controller.hardware.ak80_9.AK80Limits`, which these
-    become. Position, velocity and torque are ``±max``; Kp and Kd run from 0 to max.
-    """
-
-    position_max_rad: float = 12.5
-    velocity_max_rad_s: float = 50.0
-    torque_max_nm: float = 18.0
-    kp_max_nm_per_rad: float = 500.0
-    kd_max_nm_s_per_rad: float = 5.0
-    #: deg C = raw reply byte + offset (-40 in the CubeMars manual; 0 for plain deg C).
-    temperature_offset_c: float = -40.0
-
-
-#: Firmware tables that ship with hipexo; a config adds its own under
-#: ``[motors.ranges.NAME]``. ``ak80-9`` is the AK80-9 MIT-mode firmware this project
-#: targets (the values of ``AK80Limits``).
-FIRMWARE_RANGES: dict[str, FirmwareRanges] = {"ak80-9": FirmwareRanges()}
+#: MIT-mode range tables that ship with hipexo, one per motor model (by the model's
+#: name); a config adds its own under ``[motors.ranges.NAME]``.
+FIRMWARE_RANGES: dict[str, MitRanges] = {name: m.ranges for name, m in MOTOR_MODELS.items()}
 
 
 @dataclass(frozen=True)
@@ -176,11 +159,16 @@ class MotorsConfig:
     #: Sign per side (left, right) from motor position/torque to hip flexion: -1.0 for a
     #: motor mounted the other way. Check it with ``direction_check`` at bring-up.
     direction: tuple[float, ...] = (1.0, 1.0)
-    #: Rotor turns per output turn (AK80-9: 9). One rotor turn is the position ambiguity
-    #: of the output after power-up (360/9 = 40 deg), hence zeroing at every donning.
-    gear_ratio: float = 9.0
-    #: Name of the MIT-mode range table: a key of ``FIRMWARE_RANGES`` or of ``ranges``.
-    firmware: str = "ak80-9"
+    #: The motor model, a key of :data:`~controller.hardware.motor_models.MOTOR_MODELS`:
+    #: its MIT-mode ranges and gear ratio.
+    model: str = "ak80-9"
+    #: Rotor turns per output turn; 0: the model's (AK80-9: 9). One rotor turn is the
+    #: position ambiguity of the output after power-up (360/9 = 40 deg), hence zeroing at
+    #: every donning. A value other than the model's is refused (the gear is built in).
+    gear_ratio: float = 0.0
+    #: Name of the MIT-mode range table: a key of ``FIRMWARE_RANGES`` or of ``ranges``;
+    #: empty: the model's own table.
+    firmware: str = ""
     #: How long a motor may take to answer one frame. 5 ms: a reply takes a fraction of
     #: a millisecond at 1 Mbit/s; the margin covers a user-space bridge (socketcand) and
     #: stays within half of a 10 ms tick.
@@ -190,14 +178,26 @@ class MotorsConfig:
     #: rotor turn (40 deg) is always caught and normal standing posture never is.
     standing_tolerance_deg: float = 20.0
     #: Firmware range tables defined in this config, by name.
-    ranges: dict[str, FirmwareRanges] = field(default_factory=dict)
+    ranges: dict[str, MitRanges] = field(default_factory=dict)
 
     @property
     def ids(self) -> tuple[int, int]:
         return (self.left_id, self.right_id)
 
-    def firmware_ranges(self) -> FirmwareRanges:
-        """The range table ``firmware`` names (config tables first, then shipped ones)."""
+    def motor_model(self) -> MotorModel:
+        """The table of the configured ``model``."""
+        if self.model not in MOTOR_MODELS:
+            raise ConfigError(
+                f"motors.model {self.model!r} is no motor model hipexo knows; "
+                f"accepted: {', '.join(sorted(MOTOR_MODELS))}"
+            )
+        return MOTOR_MODELS[self.model]
+
+    def firmware_ranges(self) -> MitRanges:
+        """The range table ``firmware`` names (config tables first, then shipped ones);
+        with no ``firmware``, the model's own."""
+        if not self.firmware:
+            return self.motor_model().ranges
         table = {**FIRMWARE_RANGES, **self.ranges}
         if self.firmware not in table:
             raise ConfigError(
@@ -205,6 +205,18 @@ class MotorsConfig:
                 f"accepted: {', '.join(sorted(table))} (or add [motors.ranges.{self.firmware}])"
             )
         return table[self.firmware]
+
+    def gear(self) -> float:
+        """Rotor turns per output turn: ``gear_ratio``, or the model's when it is 0."""
+        return self.gear_ratio or self.motor_model().gear_ratio
+
+    def limits(self) -> MitLimits:
+        """What the MIT-mode codec takes: the firmware's ranges with the model's gear."""
+        try:
+            return MitLimits.of(self.firmware_ranges(), self.gear())
+        except ValueError as exc:
+            name = self.firmware or self.model
+            raise ConfigError(f"motors firmware {name!r}: {exc}") from exc
 
 
 #: Where heel strikes come from; ``kinematic`` uses the hip encoders only.
@@ -534,8 +546,16 @@ def _validate_motors(m: MotorsConfig) -> None:
         raise ConfigError(
             f"motors.direction must be [left, right], each 1.0 or -1.0, got {list(m.direction)}"
         )
-    if not (math.isfinite(m.gear_ratio) and m.gear_ratio > 0):
-        raise ConfigError(f"motors.gear_ratio must be positive, got {m.gear_ratio}")
+    model = m.motor_model()
+    if not (math.isfinite(m.gear_ratio) and m.gear_ratio >= 0):
+        raise ConfigError(
+            f"motors.gear_ratio must be positive (or 0: the model's), got {m.gear_ratio}"
+        )
+    if m.gear_ratio and m.gear_ratio != model.gear_ratio:
+        raise ConfigError(
+            f"motors.gear_ratio {m.gear_ratio} is not the {model.name}'s {model.gear_ratio}:1 "
+            "(the gear is built into the motor); leave it out or set the model's"
+        )
     if not (math.isfinite(m.reply_timeout_s) and 0 < m.reply_timeout_s <= 0.05):
         raise ConfigError(
             f"motors.reply_timeout_s must be in (0, 0.05] s (a tick is 10 ms), "
@@ -545,17 +565,7 @@ def _validate_motors(m: MotorsConfig) -> None:
         raise ConfigError(
             f"motors.standing_tolerance_deg must be positive, got {m.standing_tolerance_deg}"
         )
-    r = m.firmware_ranges()
-    for name in (
-        "position_max_rad",
-        "velocity_max_rad_s",
-        "torque_max_nm",
-        "kp_max_nm_per_rad",
-        "kd_max_nm_s_per_rad",
-    ):
-        value = getattr(r, name)
-        if not (math.isfinite(value) and value > 0):
-            raise ConfigError(f"motors firmware {m.firmware!r}: {name} must be > 0, got {value}")
+    m.limits()  # every range finite and > 0
 
 
 def _validate_heel_strikes(h: HeelStrikesConfig, m: MotorsConfig) -> None:

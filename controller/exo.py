@@ -1,6 +1,6 @@
 """The exoskeleton as the loop sees it: two AK80-9 motors and the foot sensors on one CAN bus.
 
-:class:`CanExoskeleton` implements :class:`controller.loop.Exoskeleton` on a python-can
+:class:`CanExoskeleton` implements :class:`controller.messages.Exoskeleton` on a python-can
 bus it is given (socketcand to the simulated device, socketcan ``can0`` on a Jetson;
 :meth:`CanExoskeleton.from_config` builds it from ``[motors]`` and ``[heel_strikes]``).
 Each tick the loop calls :meth:`read` - which drains every frame waiting on the bus
@@ -65,13 +65,7 @@ from collections.abc import Callable, Hashable
 import can
 
 from controller.config import Config
-from controller.hardware.ak80_9 import (
-    AK80Driver,
-    AK80Limits,
-    MotorFault,
-    MotorState,
-    SpecialCommand,
-)
+from controller.hardware.ak80_9 import AK80Driver, MotorFault, MotorState, SpecialCommand
 from controller.hardware.bus_faults import (
     BusFault,
     BusFaultError,
@@ -80,6 +74,7 @@ from controller.hardware.bus_faults import (
     classify_error_frame,
 )
 from controller.hardware.continuity import PositionContinuity
+from controller.hardware.motor_models import MitLimits
 from controller.hardware.sensors import (
     FootswitchFrame,
     HasSensorIds,
@@ -90,7 +85,7 @@ from controller.hardware.sensors import (
     parse_sensor_frame,
 )
 from controller.hardware.wiring import ENABLE_WAIT_S, ExoWiring, limits_from_config
-from controller.loop import Reading
+from controller.messages import Reading
 
 __all__ = ["CanExoskeleton", "ExoWiring", "limits_from_config"]
 
@@ -112,7 +107,7 @@ class CanExoskeleton:
         clock: Callable[[], float] = time.monotonic,
         max_frames_per_tick: int = 64,
         *,
-        limits: AK80Limits | None = None,
+        limits: MitLimits | None = None,
         reply_timeout_s: float = 0.005,
         standing_tolerance_deg: float | None = None,
         silent_after_s: float = 0.5,
@@ -133,7 +128,7 @@ class CanExoskeleton:
         self.sensors = as_sensor_ids(sensors) if sensors is not None else None
         self.clock = clock
         self.max_frames = max_frames_per_tick
-        self.limits = limits if limits is not None else AK80Limits()
+        self.limits = limits if limits is not None else MitLimits()
         self.reply_timeout_s = reply_timeout_s
         self.standing_tolerance_deg = standing_tolerance_deg
         #: The visit's standing readings (deg per side): the enable check compares the

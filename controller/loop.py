@@ -31,7 +31,7 @@ import sys
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
@@ -46,8 +46,10 @@ from controller.messages import (
     TELEMETRY_DTYPE,
     AdaptationJob,
     BinInfo,
+    Exoskeleton,
     HeadUpdate,
     LoopHealth,
+    Reading,
     TelemetryBatch,
     UpdateReport,
 )
@@ -57,24 +59,6 @@ from controller.torque import TorqueProfiles
 
 FloatArray = NDArray[np.float64]
 SIDES = ("left", "right")
-
-
-@dataclass
-class Reading:
-    """What the exoskeleton reported since the last tick."""
-
-    hip_deg: tuple[float, float]
-    age_s: tuple[float, float]
-    heel_strikes: tuple[bool, bool] = (False, False)
-    truth_phase_pct: tuple[float, float] | None = None
-    applied_torque_nm: tuple[float, float] = (math.nan, math.nan)
-    faults: list[str] = field(default_factory=list)
-
-
-class Exoskeleton(Protocol):
-    def read(self) -> Reading: ...
-
-    def send(self, torque_nm: tuple[float, float]) -> None: ...
 
 
 class EventSource(Protocol):

@@ -21,6 +21,7 @@ API, the runtime and the page alike.
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass, field
 from typing import Any, Final, Protocol, TypeAlias
 
@@ -324,3 +325,31 @@ class Flag(Protocol):
     def clear(self) -> None: ...
 
     def wait(self, timeout: float | None = ..., /) -> bool: ...
+
+
+# --------------------------------------------------------------------------- the exoskeleton
+
+
+@dataclass
+class Reading:
+    """What the exoskeleton reported since the last tick (per side: left, right).
+
+    Written by the hardware side (:class:`controller.exo.CanExoskeleton`, the simulated
+    device) and read by the control loop; it lives here, hardware-neutral, so neither
+    side imports the other.
+    """
+
+    hip_deg: tuple[float, float]
+    age_s: tuple[float, float]
+    heel_strikes: tuple[bool, bool] = (False, False)
+    truth_phase_pct: tuple[float, float] | None = None
+    applied_torque_nm: tuple[float, float] = (math.nan, math.nan)
+    faults: list[str] = field(default_factory=list)
+
+
+class Exoskeleton(Protocol):
+    """The exoskeleton as the 100 Hz loop sees it: one reading, then both torques."""
+
+    def read(self) -> Reading: ...
+
+    def send(self, torque_nm: tuple[float, float]) -> None: ...

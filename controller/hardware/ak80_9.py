@@ -27,7 +27,7 @@ Protocol (the mini-cheetah packing CubeMars adopted for MIT mode; big-endian bit
     [3]     velocity      hi 8 of 12
     [4]     velocity lo 4 | torque hi 4
     [5]     torque        lo 8 of 12
-    [6]     temperature   raw byte, deg C = raw + AK80Limits.temperature_offset_c
+    [6]     temperature   raw byte, deg C = raw + MitLimits.temperature_offset_c
     [7]     error code    see MotorError
 
   Sources disagree on the arbitration id of the reply (the host id, 0 by default, in
@@ -41,7 +41,7 @@ Protocol (the mini-cheetah packing CubeMars adopted for MIT mode; big-endian bit
 Every field is a linear map of ``[min, max]`` onto ``[0, 2**bits - 1]``. The ranges are
 not fixed by the protocol: CubeMars manuals and firmware releases publish different
 velocity and torque ranges for the same AK80-9, and a wrong range silently scales every
-command. They therefore live in :class:`AK80Limits`, which config provides, rather than
+command. They therefore live in :class:`MitLimits`, which config provides, rather than
 in constants. The encoder rounds to the nearest level
 (the mini-cheetah truncates), so decoding returns the value within half a quantization
 step; values outside the range are clamped, and NaN or infinity raise ``ValueError``
@@ -64,14 +64,18 @@ from typing import Any, Final, Self
 
 import can
 
+from controller.hardware.motor_models import (
+    KD_BITS,
+    KP_BITS,
+    POSITION_BITS,
+    TORQUE_BITS,
+    VELOCITY_BITS,
+    MitLimits,
+)
+
 logger = logging.getLogger(__name__)
 
 FRAME_LENGTH: Final = 8
-POSITION_BITS: Final = 16
-VELOCITY_BITS: Final = 12
-KP_BITS: Final = 12
-KD_BITS: Final = 12
-TORQUE_BITS: Final = 12
 
 #: Arbitration id the host uses, and on which mini-cheetah-lineage firmware replies.
 DEFAULT_HOST_ID: Final = 0
@@ -82,75 +86,7 @@ MAX_MOTOR_ID: Final = 0xFF
 MAX_DISCARDED_FRAMES: Final = 1024
 
 
-# --------------------------------------------------------------------------- limits
-
-
-@dataclass(frozen=True)
-class AK80Limits:
-    """Ranges of the MIT-mode fields, which must match the motor's firmware.
-
-    Defaults are the values of the AK80-9 MIT-mode firmware this project targets. Other
-    firmware releases use other ranges (see the module docstring); read them from the
-    motor's manual or its CubeMars configuration tool and put them in config, never edit
-    them here. Position, velocity and torque ranges are symmetric (``±max``); Kp and Kd
-    run from 0 to their maximum. All quantities are on the output shaft.
-    """
-
-    position_max_rad: float = 12.5
-    velocity_max_rad_s: float = 50.0
-    torque_max_nm: float = 18.0
-    kp_max_nm_per_rad: float = 500.0
-    kd_max_nm_s_per_rad: float = 5.0
-    #: Rotor turns per output turn. MIT-mode quantities are output-side already, so the
-    #: codec does not use it; it is kept beside the ranges for rotor-side diagnostics.
-    gear_ratio: float = 9.0
-    #: deg C = raw byte + offset. The CubeMars manual offsets the reply's temperature
-    #: byte by -40 (raw 0..255 -> -40..215 deg C), which is the default here; set 0 for
-    #: firmware that sends plain deg C. A wrong offset shifts over-temperature checks.
-    temperature_offset_c: float = -40.0
-
-    def __post_init__(self) -> None:
-        for name in (
-            "position_max_rad",
-            "velocity_max_rad_s",
-            "torque_max_nm",
-            "kp_max_nm_per_rad",
-            "kd_max_nm_s_per_rad",
-            "gear_ratio",
-        ):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0.0):
-                raise ValueError(f"AK80Limits.{name} must be finite and > 0, got {value!r}")
-        if not math.isfinite(self.temperature_offset_c):
-            raise ValueError("AK80Limits.temperature_offset_c must be finite")
-
-    @property
-    def position_step_rad(self) -> float:
-        return quantization_step(-self.position_max_rad, self.position_max_rad, POSITION_BITS)
-
-    @property
-    def velocity_step_rad_s(self) -> float:
-        return quantization_step(-self.velocity_max_rad_s, self.velocity_max_rad_s, VELOCITY_BITS)
-
-    @property
-    def torque_step_nm(self) -> float:
-        return quantization_step(-self.torque_max_nm, self.torque_max_nm, TORQUE_BITS)
-
-    @property
-    def kp_step_nm_per_rad(self) -> float:
-        return quantization_step(0.0, self.kp_max_nm_per_rad, KP_BITS)
-
-    @property
-    def kd_step_nm_s_per_rad(self) -> float:
-        return quantization_step(0.0, self.kd_max_nm_s_per_rad, KD_BITS)
-
-
 # --------------------------------------------------------------------------- scalar maps
-
-
-def quantization_step(x_min: float, x_max: float, bits: int) -> float:
-    """Distance between two neighbouring levels of a ``bits``-wide field over the range."""
-    return (x_max - x_min) / ((1 << bits) - 1)
 
 
 def float_to_uint(value: float, x_min: float, x_max: float, bits: int) -> int:
@@ -242,7 +178,7 @@ class MotorState:
     timestamp_s: float = 0.0
 
 
-def encode_command(command: MitCommand, limits: AK80Limits) -> bytes:
+def encode_command(command: MitCommand, limits: MitLimits) -> bytes:
     """Pack a set-point into the 8 data bytes of an MIT-mode command frame.
 
     Raises ``ValueError`` for a non-finite field and for the (absurd) set-point whose
@@ -279,7 +215,7 @@ def encode_command(command: MitCommand, limits: AK80Limits) -> bytes:
     return data
 
 
-def decode_command(data: bytes | bytearray, limits: AK80Limits) -> MitCommand:
+def decode_command(data: bytes | bytearray, limits: MitLimits) -> MitCommand:
     """Unpack an MIT-mode command frame (what the motor, or its simulation, does)."""
     if len(data) != FRAME_LENGTH:
         raise FrameError(f"command frame has {len(data)} bytes, expected {FRAME_LENGTH}")
@@ -301,7 +237,7 @@ def decode_command(data: bytes | bytearray, limits: AK80Limits) -> MitCommand:
     )
 
 
-def encode_reply(state: MotorState, limits: AK80Limits) -> bytes:
+def encode_reply(state: MotorState, limits: MitLimits) -> bytes:
     """Pack a motor state into a reply frame (the motor's side; used by the simulation).
 
     ``timestamp_s`` is not transmitted. Temperature is rounded to a whole degree and
@@ -340,7 +276,7 @@ def encode_reply(state: MotorState, limits: AK80Limits) -> bytes:
 
 
 def decode_reply(
-    data: bytes | bytearray, limits: AK80Limits, *, timestamp_s: float = 0.0
+    data: bytes | bytearray, limits: MitLimits, *, timestamp_s: float = 0.0
 ) -> MotorState:
     """Unpack a reply frame; raises :class:`FrameError` if it is not 8 bytes long."""
     if len(data) != FRAME_LENGTH:
@@ -488,7 +424,7 @@ class AK80Driver:
         self,
         bus: can.BusABC,
         motor_id: int,
-        limits: AK80Limits | None = None,
+        limits: MitLimits | None = None,
         *,
         reply_timeout_s: float = 0.005,
         host_id: int = DEFAULT_HOST_ID,
@@ -505,7 +441,7 @@ class AK80Driver:
             raise ValueError(f"reply_timeout_s must be finite and > 0, got {reply_timeout_s}")
         self._bus = bus
         self._motor_id = motor_id
-        self._limits = limits if limits is not None else AK80Limits()
+        self._limits = limits if limits is not None else MitLimits()
         self._reply_timeout_s = reply_timeout_s
         self._host_id = host_id
         self._in_motor_mode = False
@@ -524,7 +460,7 @@ class AK80Driver:
         return self._motor_id
 
     @property
-    def limits(self) -> AK80Limits:
+    def limits(self) -> MitLimits:
         return self._limits
 
     @property

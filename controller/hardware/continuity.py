@@ -200,7 +200,7 @@ class BusKeeper:
         self.close()
         bus = self._open_bus(bus_cfg)
         self._bus, self._bus_cfg, self._lost = bus, bus_cfg, None
-        self.continuity = PositionContinuity(self.cfg.motors.gear_ratio)
+        self.continuity = PositionContinuity(self.cfg.motors.gear())
         self.continuity.lose("a new connection to the bus")
         return bus, self.continuity
 

@@ -60,7 +60,6 @@ import can
 from controller.hardware.ak80_9 import (
     DEFAULT_HOST_ID,
     MAX_MOTOR_ID,
-    AK80Limits,
     FrameError,
     MitCommand,
     MotorError,
@@ -70,6 +69,7 @@ from controller.hardware.ak80_9 import (
     encode_reply,
     parse_special,
 )
+from controller.hardware.motor_models import MitLimits
 
 logger = logging.getLogger(__name__)
 
@@ -137,7 +137,7 @@ class SimulatedAK80:
         self,
         bus: can.BusABC,
         motor_id: int,
-        limits: AK80Limits | None = None,
+        limits: MitLimits | None = None,
         *,
         watchdog_timeout_s: float = DEFAULT_WATCHDOG_TIMEOUT_S,
         clock: Callable[[], float] = time.monotonic,
@@ -155,7 +155,7 @@ class SimulatedAK80:
             raise ValueError(f"watchdog_timeout_s must be finite and > 0, got {watchdog_timeout_s}")
         self._bus = bus
         self._motor_id = motor_id
-        self._limits = limits if limits is not None else AK80Limits()
+        self._limits = limits if limits is not None else MitLimits()
         self._watchdog_timeout_s = watchdog_timeout_s
         self._clock = clock
         self._reply_id = reply_id

@@ -10,8 +10,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Final
 
-from controller.config import FirmwareRanges, MotorsConfig
-from controller.hardware.ak80_9 import AK80Limits
+from controller.config import MotorsConfig
+from controller.hardware.motor_models import MitLimits
 
 #: Wait per try for a reply while enabling or bringing up: the first frames through a
 #: user-space bridge (socketcand) on a busy host can take tens of ms; a real bus answers
@@ -31,15 +31,6 @@ class ExoWiring:
         return cls(motors.left_id, motors.right_id, (motors.direction[0], motors.direction[1]))
 
 
-def limits_from_config(motors: MotorsConfig) -> AK80Limits:
-    """The AK80-9 MIT ranges ``[motors] firmware`` names, with the configured gear ratio."""
-    r: FirmwareRanges = motors.firmware_ranges()
-    return AK80Limits(
-        position_max_rad=r.position_max_rad,
-        velocity_max_rad_s=r.velocity_max_rad_s,
-        torque_max_nm=r.torque_max_nm,
-        kp_max_nm_per_rad=r.kp_max_nm_per_rad,
-        kd_max_nm_s_per_rad=r.kd_max_nm_s_per_rad,
-        gear_ratio=motors.gear_ratio,
-        temperature_offset_c=r.temperature_offset_c,
-    )
+def limits_from_config(motors: MotorsConfig) -> MitLimits:
+    """The MIT ranges ``[motors]`` names (model, firmware) with the model's gear ratio."""
+    return motors.limits()

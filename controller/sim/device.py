@@ -72,12 +72,8 @@ import can
 import numpy as np
 from numpy.typing import NDArray
 
-from controller.hardware.ak80_9 import (
-    DEFAULT_HOST_ID,
-    MAX_MOTOR_ID,
-    AK80Limits,
-    SpecialCommand,
-)
+from controller.hardware.ak80_9 import DEFAULT_HOST_ID, MAX_MOTOR_ID, SpecialCommand
+from controller.hardware.motor_models import MitLimits
 from controller.hardware.sensors import (
     DEFAULT_LEFT_FOOTSWITCH_ID,
     DEFAULT_LEFT_HEEL_STRIKE_ID,
@@ -781,7 +777,7 @@ class _ContinuousDevice(_Device):
         return SimulatedAK80(
             bus,
             motor_id,
-            AK80Limits(gear_ratio=spec.gear_ratio),
+            MitLimits(gear_ratio=spec.gear_ratio),
             watchdog_timeout_s=spec.watchdog_timeout_s,
             load=PendulumLoad(rest_rad=standing_rad(spec, side)),
             power_up_offset_rad=spec.power_up_turns[side] * 2.0 * math.pi / spec.gear_ratio,

@@ -19,13 +19,7 @@ import can
 import pytest
 
 from controller.hardware.ak80_9 import (
-    KD_BITS,
-    KP_BITS,
-    POSITION_BITS,
-    TORQUE_BITS,
-    VELOCITY_BITS,
     AK80Driver,
-    AK80Limits,
     FaultKind,
     FrameError,
     MitCommand,
@@ -44,9 +38,17 @@ from controller.hardware.ak80_9 import (
     parse_special,
     uint_to_float,
 )
+from controller.hardware.motor_models import (
+    KD_BITS,
+    KP_BITS,
+    POSITION_BITS,
+    TORQUE_BITS,
+    VELOCITY_BITS,
+    MitLimits,
+)
 from controller.hardware.sim_motor import SimulatedAK80, SimulatedMotorBus, WatchdogTimeout
 
-LIMITS = AK80Limits()
+LIMITS = MitLimits()
 MOTOR_ID = 1
 # Many exchanges per test must fit the < 5 s budget; a missing reply is waited for 20 ms.
 SHORT_TIMEOUT_S = 0.02
@@ -163,7 +165,7 @@ def test_default_limits_are_the_documented_ak80_9_values() -> None:
 @pytest.mark.parametrize("bad", [0.0, -1.0, math.nan, math.inf])
 def test_limits_reject_non_positive_or_non_finite(field: str, bad: float) -> None:
     with pytest.raises(ValueError, match=field):
-        AK80Limits(**{field: bad})
+        MitLimits(**{field: bad})
 
 
 @pytest.mark.parametrize("bits", [12, 16])
@@ -244,7 +246,7 @@ def test_reply_bit_layout_and_temperature_offset() -> None:
     assert state.temperature_c == 0x50 - 40
     assert state.error_code == 3
     assert encode_reply(state, LIMITS) == data
-    unoffset = decode_reply(data, AK80Limits(temperature_offset_c=0.0))
+    unoffset = decode_reply(data, MitLimits(temperature_offset_c=0.0))
     assert unoffset.temperature_c == 0x50
 
 

@@ -25,7 +25,6 @@ from controller.config import REPO_ROOT, Config, load_config
 from controller.estimator.tcn import TCN
 from controller.exo import CanExoskeleton
 from controller.hardware.ak80_9 import (
-    AK80Limits,
     FaultKind,
     MotorError,
     MotorState,
@@ -33,12 +32,13 @@ from controller.hardware.ak80_9 import (
     encode_reply,
     fault_kind_for_error_code,
 )
+from controller.hardware.motor_models import MitLimits
 from controller.loop import ControlLoop, LoopSpec
 from controller.sim import gait
 from controller.torque import TorqueProfiles
 
 MODELS = REPO_ROOT / "configs" / "models"
-LIMITS = AK80Limits()
+LIMITS = MitLimits()
 MOTOR_IDS = (1, 2)
 RATE_HZ = 100
 WARMUP = 250  # ticks of good input: estimator window filled, torque faded in

@@ -21,7 +21,7 @@ import pytest
 
 from controller.config import REPO_ROOT, CanConfig, Config, MotorsConfig
 from controller.exo import CanExoskeleton
-from controller.hardware.ak80_9 import AK80Limits, MotorError, decode_command, parse_special
+from controller.hardware.ak80_9 import MotorError, decode_command, parse_special
 from controller.hardware.bringup import (
     BringUpError,
     Check,
@@ -31,11 +31,12 @@ from controller.hardware.bringup import (
     zero_encoders,
 )
 from controller.hardware.bus_faults import BusFault, BusFaultError
+from controller.hardware.motor_models import MitLimits
 
 from ._sim_rig import SimRig
 
 MakeRig = Callable[..., SimRig]
-LIMITS = AK80Limits()
+LIMITS = MitLimits()
 
 
 @pytest.fixture

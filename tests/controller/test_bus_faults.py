@@ -18,16 +18,17 @@ import pytest
 
 from controller.config import Config
 from controller.exo import CanExoskeleton
-from controller.hardware.ak80_9 import AK80Limits, MotorError, decode_command, parse_special
+from controller.hardware.ak80_9 import MotorError, decode_command, parse_special
 from controller.hardware.bus_faults import (
     BusFault,
     BusFaultError,
     classify_error_frame,
 )
+from controller.hardware.motor_models import MitLimits
 
 from ._sim_rig import SimRig
 
-LIMITS = AK80Limits()
+LIMITS = MitLimits()
 MakeRig = Callable[..., SimRig]
 
 

@@ -22,6 +22,7 @@ from controller.exo import CanExoskeleton
 from controller.hardware.ak80_9 import MotorState
 from controller.hardware.bus_faults import BusFault, BusFaultError
 from controller.hardware.continuity import BusKeeper, PositionContinuity
+from controller.hardware.motor_models import MitLimits
 from controller.hardware.sim_motor import SimulatedAK80, SimulatedMotorBus
 
 _channels = itertools.count()
@@ -151,9 +152,9 @@ def test_a_new_visit_or_zero_checks_the_posture_again(walker: Walker) -> None:
 
 
 def other_frame(driver: object) -> bytes:
-    from controller.hardware.ak80_9 import AK80Limits, MitCommand, encode_command
+    from controller.hardware.ak80_9 import MitCommand, encode_command
 
-    return encode_command(MitCommand(kd_nm_s_per_rad=0.5), AK80Limits())
+    return encode_command(MitCommand(kd_nm_s_per_rad=0.5), MitLimits())
 
 
 def test_another_host_commanding_the_motors_quiets_the_keeper(walker: Walker) -> None:

@@ -12,12 +12,13 @@ from dataclasses import replace
 import pytest
 
 from controller.config import Config
-from controller.hardware.ak80_9 import AK80Limits, decode_command, parse_special
+from controller.hardware.ak80_9 import decode_command, parse_special
 from controller.hardware.bringup import StoppedByEStop, direction_check
+from controller.hardware.motor_models import MitLimits
 
 from ._sim_rig import SimRig
 
-LIMITS = AK80Limits()
+LIMITS = MitLimits()
 
 
 @pytest.fixture

@@ -14,8 +14,8 @@ import pytest
 from controller.adaptation_worker import serve_adaptation
 from controller.config import REPO_ROOT, load_config
 from controller.estimator.tcn import TCN
-from controller.loop import ControlLoop, LoopSpec, Reading
-from controller.messages import TELEMETRY_DTYPE, AdaptationJob, Shutdown, TelemetryBatch
+from controller.loop import ControlLoop, LoopSpec
+from controller.messages import TELEMETRY_DTYPE, AdaptationJob, Reading, Shutdown, TelemetryBatch
 from controller.safety import TorqueGuard
 from controller.sim import gait
 from controller.torque import TorqueProfiles

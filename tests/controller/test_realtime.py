@@ -148,7 +148,8 @@ import json, math, sys, threading, time
 from controller import realtime
 from controller.config import load_config
 from controller.controller_process import load_estimators, run_guarded
-from controller.loop import ControlLoop, LoopSpec, Reading
+from controller.loop import ControlLoop, LoopSpec
+from controller.messages import Reading
 from controller.torque import TorqueProfiles
 
 cfg = load_config()

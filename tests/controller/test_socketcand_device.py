@@ -27,13 +27,8 @@ import can
 import numpy as np
 import pytest
 
-from controller.hardware.ak80_9 import (
-    AK80Driver,
-    AK80Limits,
-    MitCommand,
-    decode_reply,
-    encode_command,
-)
+from controller.hardware.ak80_9 import AK80Driver, MitCommand, decode_reply, encode_command
+from controller.hardware.motor_models import MitLimits
 from controller.hardware.sim_motor import SimulatedAK80
 from controller.hardware.socketcand import (
     SocketcandProtocolError,
@@ -58,7 +53,7 @@ from controller.sim.device import (
     stop_device_process,
 )
 
-LIMITS = AK80Limits()
+LIMITS = MitLimits()
 #: Waits for something that normally takes milliseconds.
 GENEROUS_S = 2.0
 #: Replies normally take a fraction of a millisecond; see the module docstring.
