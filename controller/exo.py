@@ -56,7 +56,6 @@ simulator.
 from __future__ import annotations
 
 import contextlib
-import errno
 import math
 import threading
 import time
@@ -65,15 +64,9 @@ from collections.abc import Callable, Hashable
 import can
 
 from controller.config import Config
-from controller.hardware.ak80_9 import AK80Driver, MotorFault, MotorState, SpecialCommand
-from controller.hardware.bus_faults import (
-    BusFault,
-    BusFaultError,
-    ExoFault,
-    bus_lost_reason,
-    classify_error_frame,
-)
+from controller.hardware.bus_faults import BusFault, BusFaultError, ExoFault
 from controller.hardware.continuity import PositionContinuity
+from controller.hardware.motor import Motor, MotorBus, MotorFault, MotorState
 from controller.hardware.motor_models import MitLimits
 from controller.hardware.sensors import (
     FootswitchFrame,
@@ -84,7 +77,7 @@ from controller.hardware.sensors import (
     as_sensor_ids,
     parse_sensor_frame,
 )
-from controller.hardware.wiring import ENABLE_WAIT_S, ExoWiring, limits_from_config
+from controller.hardware.wiring import ENABLE_WAIT_S, ExoWiring, limits_from_config, make_motors
 from controller.messages import Reading
 
 __all__ = ["CanExoskeleton", "ExoWiring", "limits_from_config"]
@@ -141,10 +134,14 @@ class CanExoskeleton:
         #: Why the last enable checked the posture (None: it did not need to).
         self.posture_checked: str | None = None
         self.silent_after_s = silent_after_s
-        self.drivers = [
-            AK80Driver(bus, wiring.left_motor_id, self.limits, reply_timeout_s=reply_timeout_s),
-            AK80Driver(bus, wiring.right_motor_id, self.limits, reply_timeout_s=reply_timeout_s),
-        ]
+        self.drivers: list[Motor] = make_motors(
+            bus,
+            (wiring.left_motor_id, wiring.right_motor_id),
+            self.limits,
+            reply_timeout_s=reply_timeout_s,
+        )
+        #: The exchange with the motors and the names of its faults (bus_lost, error frames).
+        self.port = MotorBus(bus, self.drivers, SIDES, wait_s=max(ENABLE_WAIT_S, reply_timeout_s))
         self._hip = [math.nan, math.nan]
         self._applied = [math.nan, math.nan]
         self._seen_at = [-math.inf, -math.inf]
@@ -161,9 +158,6 @@ class CanExoskeleton:
         #: Frames nobody expects on this bus (no motor's reply, no configured sensor), by
         #: CAN id: what the trial's summary names.
         self.unknown_ids: dict[int, int] = {}
-        #: Why the bus is gone (see BusFault.BUS_LOST); None while it is there.
-        self.bus_lost: str | None = None
-        self.error_frames = 0
         self.bursts = 0
         self.contact = [False, False]
 
@@ -198,6 +192,16 @@ class CanExoskeleton:
         return self._enabled
 
     @property
+    def bus_lost(self) -> str | None:
+        """Why the bus is gone (see BusFault.BUS_LOST); None while it is there."""
+        return self.port.bus_lost
+
+    @property
+    def error_frames(self) -> int:
+        """Error frames seen on the bus so far (harmless ones too)."""
+        return self.port.error_frames
+
+    @property
     def faults(self) -> list[str]:
         """The names of every fault seen so far (``BusFault`` values), in order."""
         return [str(f.fault) for f in self.fault_log]
@@ -211,10 +215,8 @@ class CanExoskeleton:
         try:
             states = self._zero_first()
             self._check_standing(states)
-            self._exchange_all(
-                lambda d: d.send_special(SpecialCommand.ENTER_MOTOR_MODE),
-                BusFault.MOTOR_NOT_ENABLED,
-                "enter motor mode",
+            self._exchange(
+                lambda m: m.send_enable(), BusFault.MOTOR_NOT_ENABLED, "enter motor mode"
             )
             confirmed = self._confirm_motor_mode()
         except BusFaultError as error:
@@ -233,18 +235,12 @@ class CanExoskeleton:
             self._applied[s] = state.torque_nm * sign
 
     def _zero_first(self) -> list[MotorState]:
-        last: BusFaultError | None = None
-        for _ in range(SILENT_TRIES):
-            try:
-                return self._exchange_all(
-                    lambda d: d.send_command(torque_nm=0.0), BusFault.MOTOR_SILENT, "zero command"
-                )
-            except BusFaultError as error:
-                if error.fault is not BusFault.MOTOR_SILENT:
-                    raise
-                last = error
-        assert last is not None
-        raise last
+        return self._exchange(
+            lambda m: m.send_command(torque_nm=0.0),
+            BusFault.MOTOR_SILENT,
+            "zero command",
+            tries=SILENT_TRIES,
+        )
 
     def _check_standing(self, states: list[MotorState]) -> None:
         tol = self.standing_tolerance_deg
@@ -278,8 +274,8 @@ class CanExoskeleton:
         in_time = [0, 0]
         for _ in range(CONFIRM_ATTEMPTS):
             sent_at = time.monotonic()
-            states = self._exchange_all(
-                lambda d: d.send_command(torque_nm=0.0),
+            states = self._exchange(
+                lambda m: m.send_command(torque_nm=0.0),
                 BusFault.MOTOR_NOT_ENABLED,
                 "zero-torque command in motor mode",
                 record_times=True,
@@ -305,85 +301,40 @@ class CanExoskeleton:
             worst,
         )
 
-    def _exchange_all(
+    def _exchange(
         self,
-        send: Callable[[AK80Driver], None],
+        send: Callable[[Motor], None],
         missing: BusFault,
         what: str,
         *,
+        tries: int = 1,
         record_times: bool = False,
     ) -> list[MotorState]:
-        """Send one frame to each motor, wait for both replies (ENABLE_WAIT_S)."""
+        """Send one frame to each motor, wait for both replies (ENABLE_WAIT_S a try)."""
         self._reply_time = [math.nan, math.nan]
-        for s, driver in enumerate(self.drivers):
-            if self.continuity is not None:
-                self.continuity.asked(s)
-            try:
-                send(driver)
-            except MotorFault as fault:
-                lost = bus_lost_reason(fault)
-                if lost is not None:
-                    self.bus_lost = lost
-                    raise BusFaultError(BusFault.BUS_LOST, _lost_detail(lost)) from fault
-                raise BusFaultError(
-                    BusFault.SEND_FAILED, _send_hint(SIDES[s], what, fault), SIDES[s]
-                ) from fault
-        states: list[MotorState | None] = [None, None]
-        deadline = time.monotonic() + max(ENABLE_WAIT_S, self.reply_timeout_s)
-        while states[0] is None or states[1] is None:
-            remaining = deadline - time.monotonic()
-            msg = self._recv(remaining) if remaining > 0 else None
-            if msg is None:
-                s = 0 if states[0] is None else 1
-                hint = (
-                    "powered but silent: a motor in servo mode or on another CAN id "
-                    f"(expected id {self.drivers[s].motor_id}), or no motor power"
-                    if missing is BusFault.MOTOR_SILENT
-                    else "it answers frames but did not confirm motor mode"
-                )
-                raise BusFaultError(
-                    missing,
-                    f"{SIDES[s]} motor (id {self.drivers[s].motor_id}) did not answer the "
-                    f"{what} within {max(ENABLE_WAIT_S, self.reply_timeout_s) * 1e3:.0f} ms: "
-                    f"{hint}",
-                    SIDES[s],
-                )
-            if msg.is_error_frame:
-                self.error_frames += 1
-                bad = classify_error_frame(msg)
-                if bad is not None:
-                    raise BusFaultError(bad.fault, bad.detail, bad.side)
-                continue
-            for s, driver in enumerate(self.drivers):
-                try:
-                    state = driver.accept_frame(msg)
-                except MotorFault as exc:
-                    raise BusFaultError(*_motor_fault(s, exc)) from exc
-                if state is not None:
-                    states[s] = state
-                    self.last_state[s] = state
-                    if self.continuity is not None:
-                        self.continuity.observe(s, state)
-                    if record_times:
-                        self._reply_time[s] = time.monotonic()
-                    break
-        return [states[0], states[1]]
+        continuity = self.continuity
 
-    def _recv(self, timeout_s: float) -> can.Message | None:
-        try:
-            return self.bus.recv(timeout=timeout_s)
-        except (can.CanError, OSError) as error:
-            lost = bus_lost_reason(error)
-            if lost is not None:
-                self.bus_lost = lost
-                raise BusFaultError(BusFault.BUS_LOST, _lost_detail(lost)) from error
-            raise BusFaultError(BusFault.RECEIVE_FAILED, f"receive failed: {error}") from error
+        def on_reply(s: int, state: MotorState) -> None:
+            self.last_state[s] = state
+            if continuity is not None:
+                continuity.observe(s, state)
+            if record_times:
+                self._reply_time[s] = time.monotonic()
+
+        return self.port.exchange(
+            send,
+            what,
+            missing=missing,
+            tries=tries,
+            before_send=None if continuity is None else continuity.asked,
+            on_reply=on_reply,
+        )
 
     def _leave_motor_mode(self) -> None:
-        for driver in self.drivers:
+        for motor in self.drivers:
             try:
-                driver.send_command(torque_nm=0.0)
-                driver.send_special(SpecialCommand.EXIT_MOTOR_MODE)
+                motor.send_command(torque_nm=0.0)
+                motor.send_disable()
             except MotorFault:
                 pass  # the motor's own watchdog zeroes torque
         self._enabled = False
@@ -422,13 +373,8 @@ class CanExoskeleton:
         self._send_zero()
         self._estop.clear()
 
-    def _drain(self, max_frames: int = 4096) -> None:
-        for _ in range(max_frames):
-            try:
-                if self.bus.recv(timeout=0.0) is None:
-                    return
-            except (can.CanError, OSError):
-                return
+    def _drain(self) -> None:
+        self.port.drain_quietly()
 
     # -- the loop's interface ----------------------------------------------------------
 
@@ -457,8 +403,7 @@ class CanExoskeleton:
             if msg is None:
                 break
             if msg.is_error_frame:
-                self.error_frames += 1
-                bad = classify_error_frame(msg)
+                bad = self.port.error_frame(msg)
                 if bad is not None:
                     faults.append(self._record(bad))
                 continue
@@ -507,19 +452,17 @@ class CanExoskeleton:
         return str(fault)
 
     def _receive_failed(self, error: BaseException) -> str:
-        lost = bus_lost_reason(error)
-        if lost is None:
-            return self._record(ExoFault(BusFault.RECEIVE_FAILED, str(error)))
-        return self._lose_bus(lost)
-
-    def _lose_bus(self, reason: str) -> str:
-        """The bus is gone: one ``bus_lost`` fault; nothing is sent on it any more."""
-        first = self.bus_lost is None
-        self.bus_lost = reason
-        fault = ExoFault(BusFault.BUS_LOST, _lost_detail(reason))
-        if first:
-            self.fault_log.append(fault)
+        fault = self._lost_once(lambda: self.port.receive_fault(error))
         return str(fault)
+
+    def _lost_once(self, name: Callable[[], ExoFault]) -> ExoFault:
+        """The fault ``name`` gives, logged; a ``bus_lost`` one only the first time (the
+        bus is gone: nothing is sent on it any more)."""
+        first = self.bus_lost is None
+        fault = name()
+        if fault.fault is not BusFault.BUS_LOST or first:
+            self.fault_log.append(fault)
+        return fault
 
     def _sensor_frame(self, msg: can.Message, strikes: list[bool], faults: list[str]) -> bool:
         assert self.sensors is not None
@@ -555,8 +498,7 @@ class CanExoskeleton:
             try:
                 state = driver.accept_frame(msg)
             except MotorFault as exc:
-                fault, detail, side = _motor_fault(s, exc)
-                faults.append(self._record(ExoFault(fault, detail, side)))
+                faults.append(self._record(self.port.reply_fault(s, exc)))
                 return True
             if state is not None:
                 sign = self.wiring.direction[s]
@@ -586,19 +528,8 @@ class CanExoskeleton:
             try:
                 driver.send_command(torque_nm=torque_nm[s] * self.wiring.direction[s])
             except MotorFault as fault:
-                lost = bus_lost_reason(fault)
-                if lost is not None:
-                    self._pending.append(ExoFault(BusFault.BUS_LOST, _lost_detail(lost)))
-                    self._lose_bus(lost)
+                if self._send_failed(s, "torque command", fault):
                     return
-                self._pending.append(
-                    ExoFault(
-                        BusFault.SEND_FAILED,
-                        _send_hint(SIDES[s], "torque command", fault),
-                        SIDES[s],
-                    )
-                )
-                self.fault_log.append(self._pending[-1])
             except ValueError as exc:  # a non-finite torque: send zero instead
                 self._pending.append(
                     ExoFault(BusFault.SEND_FAILED, f"{SIDES[s]}: refused to encode {exc}", SIDES[s])
@@ -614,33 +545,10 @@ class CanExoskeleton:
             try:
                 driver.send_command(torque_nm=0.0)
             except MotorFault as fault:
-                self._pending.append(
-                    ExoFault(
-                        BusFault.SEND_FAILED, _send_hint(SIDES[s], "zero command", fault), SIDES[s]
-                    )
-                )
-                self.fault_log.append(self._pending[-1])
+                self._send_failed(s, "zero command", fault)
 
-
-def _motor_fault(side: int, exc: MotorFault) -> tuple[BusFault, str, str]:
-    fault = BusFault.MALFORMED_FRAME if exc.kind == "malformed_frame" else BusFault.MOTOR_ERROR
-    if exc.kind == "bus_error":
-        fault = BusFault.RECEIVE_FAILED
-    return fault, f"{SIDES[side]} motor: {exc.kind}: {exc}", SIDES[side]
-
-
-def _lost_detail(reason: str) -> str:
-    return (
-        f"the CAN bus is gone ({reason}): the socketcand connection closed, the adapter "
-        "was unplugged or the device process ended; torque zero, nothing more is sent"
-    )
-
-
-def _send_hint(side: str, what: str, fault: MotorFault) -> str:
-    cause = fault.__cause__
-    hint = ""
-    if isinstance(cause, can.CanOperationError) and (
-        getattr(cause, "error_code", None) == errno.ENOBUFS or "No buffer space" in str(cause)
-    ):
-        hint = " (ENOBUFS: nothing acknowledges - motor power off, e.g. a hardware e-stop)"
-    return f"{side} {what} not sent: {fault}{hint}"
+    def _send_failed(self, s: int, what: str, fault: MotorFault) -> bool:
+        """Report a failed send in the next reading; True if the bus is gone."""
+        bad = self._lost_once(lambda: self.port.send_fault(s, what, fault))
+        self._pending.append(bad)
+        return bad.fault is BusFault.BUS_LOST

@@ -1,4 +1,11 @@
-"""CubeMars AK80-9 in MIT mode: the CAN frame codec and a driver for one motor.
+"""CubeMars AK-series motors in MIT mode: the CAN frame codec and a driver for one motor.
+
+:class:`AK80Driver` is the implementation of :class:`controller.hardware.motor.Motor`
+for every model of :data:`controller.hardware.motor_models.MOTOR_MODELS` (the AK80-9
+this project runs, the AK70-10): the packing and the error codes are the same for all
+of them, only the ranges differ, and those come in as :class:`MitLimits`. The exchange
+(waiting for replies, timeouts, stale frames) is the port's
+(:func:`controller.hardware.motor.collect_replies`); this module writes only the frames.
 
 Where this sits in the data flow: each 100 Hz tick the controller sends one MIT-mode
 command per hip motor and reads each motor's reply, which carries the encoder position
@@ -56,14 +63,21 @@ from __future__ import annotations
 import enum
 import logging
 import math
-import time
-from collections.abc import Sequence
 from dataclasses import dataclass
 from types import TracebackType
-from typing import Any, Final, Self
+from typing import Final, Self
 
 import can
 
+from controller.hardware.motor import (
+    MAX_MOTOR_ID,
+    FaultKind,
+    MotorFault,
+    MotorState,
+    check_motor_id,
+    collect_replies,
+    discard_stale_frames,
+)
 from controller.hardware.motor_models import (
     KD_BITS,
     KP_BITS,
@@ -79,11 +93,6 @@ FRAME_LENGTH: Final = 8
 
 #: Arbitration id the host uses, and on which mini-cheetah-lineage firmware replies.
 DEFAULT_HOST_ID: Final = 0
-#: Largest motor id: the reply carries the id in one byte.
-MAX_MOTOR_ID: Final = 0xFF
-#: Upper bound on frames discarded in one call to :func:`discard_stale_frames`, so a bus
-#: flooded by a babbling node cannot hold the control loop forever.
-MAX_DISCARDED_FRAMES: Final = 1024
 
 
 # --------------------------------------------------------------------------- scalar maps
@@ -162,20 +171,6 @@ class MitCommand:
     kp_nm_per_rad: float = 0.0
     kd_nm_s_per_rad: float = 0.0
     torque_nm: float = 0.0
-
-
-@dataclass(frozen=True)
-class MotorState:
-    """One decoded reply frame."""
-
-    motor_id: int
-    position_rad: float
-    velocity_rad_s: float
-    torque_nm: float
-    temperature_c: float
-    error_code: int = 0
-    #: Receive time of the frame as python-can stamps it (interface clock, seconds).
-    timestamp_s: float = 0.0
 
 
 def encode_command(command: MitCommand, limits: MitLimits) -> bytes:
@@ -302,26 +297,6 @@ def decode_reply(
 # --------------------------------------------------------------------------- faults
 
 
-class FaultKind(enum.StrEnum):
-    """Why a motor exchange failed; compares equal to its string value."""
-
-    OVER_TEMPERATURE = "over_temperature"
-    OVER_CURRENT = "over_current"
-    OVER_VOLTAGE = "over_voltage"
-    UNDER_VOLTAGE = "under_voltage"
-    ENCODER_FAULT = "encoder_fault"
-    MOSFET_OVER_TEMPERATURE = "mosfet_over_temperature"
-    MOTOR_LOCK_UP = "motor_lock_up"
-    #: A non-zero error code this module does not know (newer firmware).
-    UNKNOWN_ERROR = "unknown_error"
-    #: No reply from the motor within the reply timeout.
-    TIMEOUT = "timeout"
-    #: A frame on the reply channel that is not a valid reply (length, id in byte 0).
-    MALFORMED_FRAME = "malformed_frame"
-    #: The CAN interface refused to send or receive.
-    BUS_ERROR = "bus_error"
-
-
 _ERROR_CODE_KINDS: Final[dict[int, FaultKind]] = {
     MotorError.OVER_TEMPERATURE: FaultKind.OVER_TEMPERATURE,
     MotorError.OVER_CURRENT: FaultKind.OVER_CURRENT,
@@ -338,63 +313,6 @@ def fault_kind_for_error_code(error_code: int) -> FaultKind | None:
     if error_code == MotorError.NONE:
         return None
     return _ERROR_CODE_KINDS.get(error_code, FaultKind.UNKNOWN_ERROR)
-
-
-class MotorFault(Exception):
-    """A motor exchange failed; the control loop must stop applying torque.
-
-    ``kind`` says why, ``motor_id`` which motor's exchange failed, ``state`` the decoded
-    reply when there was one (an error-code fault still reports position and
-    temperature), ``error_code`` the raw code of an error-code fault.
-    """
-
-    def __init__(
-        self,
-        kind: FaultKind | str,
-        detail: str = "",
-        *,
-        motor_id: int | None = None,
-        state: MotorState | None = None,
-    ) -> None:
-        self.kind = FaultKind(kind)
-        self.detail = detail
-        self.motor_id = motor_id
-        self.state = state
-        self.error_code = state.error_code if state is not None else None
-        where = f"motor {motor_id}: " if motor_id is not None else ""
-        super().__init__(f"{where}{self.kind.value}" + (f": {detail}" if detail else ""))
-
-    def __reduce__(self) -> tuple[Any, ...]:
-        # Keep the keyword-only fields when the fault crosses a process boundary (the
-        # controller reports faults to the supervisor).
-        return (_rebuild_fault, (self.kind.value, self.detail, self.motor_id, self.state))
-
-
-def _rebuild_fault(
-    kind: str, detail: str, motor_id: int | None, state: MotorState | None
-) -> MotorFault:
-    return MotorFault(kind, detail, motor_id=motor_id, state=state)
-
-
-# --------------------------------------------------------------------------- driver
-
-
-def discard_stale_frames(bus: can.BusABC, max_frames: int = MAX_DISCARDED_FRAMES) -> int:
-    """Drop frames already waiting on ``bus``; returns how many were dropped.
-
-    MIT replies carry no sequence number, so a reply that arrived after its exchange
-    timed out would be taken for the answer to the next command. Call this once per
-    tick before sending the tick's commands (:meth:`AK80Driver.command` does it itself).
-    """
-    dropped = 0
-    try:
-        while dropped < max_frames and bus.recv(timeout=0.0) is not None:
-            dropped += 1
-    except can.CanError as error:
-        raise MotorFault(FaultKind.BUS_ERROR, f"receive failed: {error}") from error
-    if dropped:
-        logger.debug("discarded %d stale frame(s)", dropped)
-    return dropped
 
 
 class AK80Driver:
@@ -433,8 +351,7 @@ class AK80Driver:
         on the wire at 1 Mbit/s; the 5 ms default leaves room for a user-space CAN bridge
         (the simulator's) and stays within half of a 10 ms tick. ``host_id``: the
         arbitration id replies may arrive on besides the motor's own."""
-        if not 1 <= motor_id <= MAX_MOTOR_ID:
-            raise ValueError(f"motor id must be in 1..{MAX_MOTOR_ID}, got {motor_id}")
+        check_motor_id(motor_id)
         if motor_id == host_id:
             raise ValueError(f"motor id {motor_id} equals the host id")
         if not (math.isfinite(reply_timeout_s) and reply_timeout_s > 0.0):
@@ -497,6 +414,18 @@ class AK80Driver:
         logger.info("motor %d zeroed", self._motor_id)
         return state
 
+    def send_enable(self) -> None:
+        """Send the enter-motor-mode frame without waiting."""
+        self.send_special(SpecialCommand.ENTER_MOTOR_MODE)
+
+    def send_disable(self) -> None:
+        """Send the exit-motor-mode frame without waiting."""
+        self.send_special(SpecialCommand.EXIT_MOTOR_MODE)
+
+    def send_set_zero(self) -> None:
+        """Send the set-zero frame without waiting."""
+        self.send_special(SpecialCommand.SET_ZERO)
+
     def send_special(self, special: SpecialCommand) -> None:
         """Send a special frame without waiting (e.g. enter motor mode on both motors,
         then :func:`collect_replies`)."""
@@ -558,20 +487,7 @@ class AK80Driver:
         Frames that are not this motor's are skipped (and dropped). Raises
         :class:`MotorFault` on timeout, on a malformed frame and on a non-zero error code.
         """
-        timeout = self._reply_timeout_s if timeout_s is None else timeout_s
-        deadline = time.monotonic() + timeout
-        while True:
-            remaining = deadline - time.monotonic()
-            msg = _recv(self._bus, remaining) if remaining > 0.0 else None
-            if msg is None:
-                raise MotorFault(
-                    FaultKind.TIMEOUT,
-                    f"no reply within {timeout * 1e3:.1f} ms",
-                    motor_id=self._motor_id,
-                )
-            state = self.accept_frame(msg)
-            if state is not None:
-                return state
+        return collect_replies([self], timeout_s)[self._motor_id]
 
     def accept_frame(self, msg: can.Message) -> MotorState | None:
         """Decode ``msg`` if it is this motor's reply; None if it belongs to someone else.
@@ -669,53 +585,3 @@ class AK80Driver:
             raise MotorFault(
                 FaultKind.BUS_ERROR, f"send failed: {error}", motor_id=self._motor_id
             ) from error
-
-
-def _recv(bus: can.BusABC, timeout_s: float) -> can.Message | None:
-    try:
-        return bus.recv(timeout=timeout_s)
-    except (can.CanError, OSError) as error:
-        raise MotorFault(FaultKind.BUS_ERROR, f"receive failed: {error}") from error
-
-
-def collect_replies(
-    drivers: Sequence[AK80Driver], timeout_s: float | None = None
-) -> dict[int, MotorState]:
-    """Read one reply per driver from the bus they share; returns them by motor id.
-
-    For the 100 Hz loop: ``discard_stale_frames(bus)``, ``send_command`` on every
-    driver, then ``collect_replies(drivers)``. Each frame goes to the driver it belongs
-    to, so one motor's reply is never dropped while waiting for another's. The timeout
-    (default: the largest of the drivers' reply timeouts) bounds the whole collection.
-    Raises :class:`MotorFault` on the first fault (for a timeout, naming the first motor
-    that did not answer).
-    """
-    if not drivers:
-        return {}
-    bus = drivers[0].bus
-    if any(driver.bus is not bus for driver in drivers):
-        raise ValueError("collect_replies needs drivers that share one bus object")
-    motor_ids = [driver.motor_id for driver in drivers]
-    if len(set(motor_ids)) != len(motor_ids):
-        raise ValueError(f"duplicate motor ids {motor_ids}")
-    timeout = max(d.reply_timeout_s for d in drivers) if timeout_s is None else timeout_s
-    deadline = time.monotonic() + timeout
-    states: dict[int, MotorState] = {}
-    while len(states) < len(drivers):
-        remaining = deadline - time.monotonic()
-        msg = _recv(bus, remaining) if remaining > 0.0 else None
-        if msg is None:
-            missing = [motor_id for motor_id in motor_ids if motor_id not in states]
-            raise MotorFault(
-                FaultKind.TIMEOUT,
-                f"no reply within {timeout * 1e3:.1f} ms from motor(s) {missing}",
-                motor_id=missing[0],
-            )
-        for driver in drivers:
-            if driver.motor_id in states:
-                continue
-            state = driver.accept_frame(msg)
-            if state is not None:
-                states[driver.motor_id] = state
-                break
-    return states

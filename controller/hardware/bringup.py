@@ -39,6 +39,7 @@ import math
 import socket
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Final, Protocol
@@ -46,15 +47,10 @@ from typing import Any, Final, Protocol
 import can
 
 from controller.config import CanConfig, Config
-from controller.hardware.ak80_9 import (
-    AK80Driver,
-    MotorFault,
-    MotorState,
-    SpecialCommand,
-    fault_kind_for_error_code,
-)
-from controller.hardware.bus_faults import BusFault, BusFaultError, classify_error_frame
-from controller.hardware.wiring import ENABLE_WAIT_S, ExoWiring, limits_from_config
+from controller.hardware.ak80_9 import fault_kind_for_error_code
+from controller.hardware.bus_faults import BusFault, BusFaultError
+from controller.hardware.motor import Motor, MotorBus, MotorFault, MotorState
+from controller.hardware.wiring import ENABLE_WAIT_S, ExoWiring, motors_from_config
 from controller.safety import TorqueGuard, torque_limit_nm
 
 SIDES: Final = ("left", "right")
@@ -195,14 +191,14 @@ def hw_check(cfg: Config, bus: can.BusABC) -> list[Check]:
     No torque is applied (the motors stay out of motor mode). One :class:`Check` per
     fact; all must pass before a trial.
     """
-    drivers = _drivers(cfg, bus)
+    port = _port(cfg, bus)
     wiring = ExoWiring.from_config(cfg.motors)
     checks = [Check("bus", True, f"{cfg.can.interface} channel {cfg.can.channel} open")]
-    errors_seen: list[str] = []
-    for s, driver in enumerate(drivers):
+    errors_seen = port.bus_errors
+    for s, driver in enumerate(port.motors):
         side = SIDES[s]
         try:
-            state = _exchange(bus, driver, None, errors_seen)
+            state = _exchange(port, s, "zero command", _zero)
         except BusFaultError as error:
             checks.append(Check(f"{side} motor answers (id {driver.motor_id})", False, str(error)))
             continue
@@ -273,17 +269,16 @@ def zero_encoders(bus: can.BusABC, cfg: Config) -> tuple[float, float]:
     zeroing, i.e. how far the old zero was from standing. Raises
     :class:`BusFaultError` if a motor does not answer or does not read zero afterwards.
     """
-    drivers = _drivers(cfg, bus)
+    port = _port(cfg, bus)
     wiring = ExoWiring.from_config(cfg.motors)
     offsets: list[float] = []
-    errors: list[str] = []
-    for s, driver in enumerate(drivers):
-        before = _exchange(bus, driver, None, errors)
-        after = _exchange(bus, driver, SpecialCommand.SET_ZERO, errors)
+    for s in range(len(port.motors)):
+        before = _exchange(port, s, "zero command", _zero)
+        after = _exchange(port, s, "set zero", lambda m: m.send_set_zero())
         # Some firmware answers the set-zero frame with the position before zeroing; the
         # next exchange shows the new zero.
         if abs(math.degrees(after.position_rad)) > ZERO_TOLERANCE_DEG:
-            after = _exchange(bus, driver, None, errors)
+            after = _exchange(port, s, "zero command", _zero)
         if abs(math.degrees(after.position_rad)) > ZERO_TOLERANCE_DEG:
             raise BusFaultError(
                 BusFault.POSITION_OFFSET,
@@ -302,12 +297,11 @@ def read_standing(bus: can.BusABC, cfg: Config) -> tuple[float, float]:
     visit subtracts these readings, so the reference survives a motor's power cycle
     (which the enable check then catches if it moved by a rotor turn).
     """
-    drivers = _drivers(cfg, bus)
+    port = _port(cfg, bus)
     wiring = ExoWiring.from_config(cfg.motors)
-    errors: list[str] = []
     out = [
-        math.degrees(_exchange(bus, d, None, errors).position_rad) * wiring.direction[s]
-        for s, d in enumerate(drivers)
+        math.degrees(_exchange(port, s, "zero command", _zero).position_rad) * wiring.direction[s]
+        for s in range(len(port.motors))
     ]
     return out[0], out[1]
 
@@ -352,18 +346,17 @@ def direction_check(
             "(the lower of [clinic] and [control] torque_limit_nm)"
         )
     s = SIDES.index(side)
-    driver = _drivers(cfg, bus)[s]
+    port = _port(cfg, bus)
     direction = cfg.motors.direction[s]
-    errors: list[str] = []
     if estop is not None and estop.is_set():
         raise StoppedByEStop("the E-STOP is latched: no direction check")
-    start = _exchange(bus, driver, None, errors)
+    start = _exchange(port, s, "zero command", _zero)
     p0 = start.position_rad
     excursion = 0.0
     guard = TorqueGuard.from_config(cfg)
     period_s = 1.0 / cfg.control.rate_hz
     try:
-        _exchange(bus, driver, SpecialCommand.ENTER_MOTOR_MODE, errors)
+        _exchange(port, s, "enter motor mode", lambda m: m.send_enable())
         t0 = time.monotonic()
         k = 0
         fading = False
@@ -371,12 +364,12 @@ def direction_check(
             fading = fading or time.monotonic() - t0 >= duration_s
             if estop is not None and estop.is_set():
                 guard.latch_fault()
-                _exchange(bus, driver, None, errors)  # zero on this tick
+                _exchange(port, s, "zero command", _zero)  # zero on this tick
                 raise StoppedByEStop(
                     f"the E-STOP stopped the {side} direction check; torque is zero"
                 )
             command = guard.fade_out() if fading else guard(torque_nm, True)
-            state = _exchange(bus, driver, command * direction, errors)
+            state = _exchange(port, s, "torque", _torque(command * direction))
             moved = (state.position_rad - p0) * direction
             if abs(moved) > abs(excursion):
                 excursion = moved
@@ -389,7 +382,7 @@ def direction_check(
             elif delay > 0:
                 time.sleep(delay)
     finally:
-        _stop_motor(bus, driver)
+        _stop_motor(port, s)
     motion_deg = math.degrees(excursion)
     measured = 0 if abs(motion_deg) < MIN_MOTION_DEG else (1 if motion_deg > 0 else -1)
     wanted = 1 if torque_nm > 0 else -1
@@ -419,96 +412,52 @@ def direction_check(
 # --------------------------------------------------------------------------- internals
 
 
-def _drivers(cfg: Config, bus: can.BusABC) -> list[AK80Driver]:
-    limits = limits_from_config(cfg.motors)
-    return [
-        AK80Driver(bus, motor_id, limits, reply_timeout_s=cfg.motors.reply_timeout_s)
-        for motor_id in cfg.motors.ids
-    ]
+#: Error-frame faults that end a bring-up step; the others are reported by hw_check.
+_FATAL: Final = frozenset({BusFault.BUS_OFF, BusFault.NO_ACK})
+
+
+def _port(cfg: Config, bus: can.BusABC) -> MotorBus:
+    motors = motors_from_config(bus, cfg.motors)
+    return MotorBus(bus, motors, SIDES, wait_s=max(ENABLE_WAIT_S, cfg.motors.reply_timeout_s))
+
+
+def _zero(motor: Motor) -> None:
+    motor.send_command(torque_nm=0.0)
+
+
+def _torque(torque_nm: float) -> Callable[[Motor], None]:
+    def send(motor: Motor) -> None:
+        motor.send_command(torque_nm=torque_nm)
+
+    return send
 
 
 def _exchange(
-    bus: can.BusABC,
-    driver: AK80Driver,
-    what: SpecialCommand | float | None,
-    errors: list[str],
-    tries: int = 3,
+    port: MotorBus, s: int, what: str, send: Callable[[Motor], None], tries: int = 3
 ) -> MotorState:
-    """One frame (a special, a torque, or None: a zero command) and its reply.
+    """One frame to motor ``s`` and its reply (``tries`` tries, stale frames dropped first).
 
-    Error frames seen are appended to ``errors``; a bus-off or no-ACK one raises.
+    Error frames seen go to ``port.bus_errors``; a bus-off or no-ACK one raises. A reply
+    with an error code is returned: the caller's checks report it.
     """
-    name = (
-        "zero command"
-        if what is None
-        else (what.name.lower().replace("_", " ") if isinstance(what, SpecialCommand) else "torque")
-    )
-    for _ in range(tries):
-        _discard(bus, errors)
-        try:
-            if isinstance(what, SpecialCommand):
-                driver.send_special(what)
-            else:
-                driver.send_command(torque_nm=0.0 if what is None else what)
-        except MotorFault as fault:
-            raise BusFaultError(
-                BusFault.SEND_FAILED, f"motor {driver.motor_id}: {name} not sent: {fault}"
-            ) from fault
-        deadline = time.monotonic() + max(ENABLE_WAIT_S, driver.reply_timeout_s)
-        while (remaining := deadline - time.monotonic()) > 0:
-            try:
-                msg = bus.recv(timeout=remaining)
-            except can.CanError as error:
-                raise BusFaultError(BusFault.RECEIVE_FAILED, str(error)) from error
-            if msg is None:
-                break
-            if msg.is_error_frame:
-                _error_frame(msg, errors)
-                continue
-            try:
-                state = driver.accept_frame(msg)
-            except MotorFault as fault:
-                if fault.state is not None:
-                    return fault.state  # an error code: reported by the caller's checks
-                raise BusFaultError(BusFault.MALFORMED_FRAME, str(fault)) from fault
-            if state is not None:
-                return state
-    raise BusFaultError(
-        BusFault.MOTOR_SILENT,
-        f"motor id {driver.motor_id} did not answer the {name} ({tries} tries, "
-        f"{max(ENABLE_WAIT_S, driver.reply_timeout_s) * 1e3:.0f} ms each): powered but silent "
-        "(servo mode, another CAN id) or no motor power",
-    )
+    return port.exchange(
+        send,
+        what,
+        only=[s],
+        tries=tries,
+        discard=True,
+        fatal=_FATAL,
+        error_codes_are_faults=False,
+    )[0]
 
 
-def _error_frame(msg: can.Message, errors: list[str]) -> None:
-    fault = classify_error_frame(msg)
-    if fault is None:
-        return
-    errors.append(str(fault))
-    if fault.fault in (BusFault.BUS_OFF, BusFault.NO_ACK):
-        raise BusFaultError(fault.fault, fault.detail)
-
-
-def _discard(bus: can.BusABC, errors: list[str], max_frames: int = 1024) -> None:
-    for _ in range(max_frames):
-        try:
-            msg = bus.recv(timeout=0.0)
-        except can.CanError as error:
-            raise BusFaultError(BusFault.RECEIVE_FAILED, str(error)) from error
-        if msg is None:
-            return
-        if msg.is_error_frame:
-            _error_frame(msg, errors)
-
-
-def _stop_motor(bus: can.BusABC, driver: AK80Driver) -> None:
+def _stop_motor(port: MotorBus, s: int) -> None:
     """Zero torque, then leave motor mode; best effort, never raises."""
+    motor = port.motors[s]
     with contextlib.suppress(MotorFault):
-        driver.send_command(torque_nm=0.0)
+        motor.send_command(torque_nm=0.0)
     time.sleep(0.002)
     with contextlib.suppress(MotorFault):
-        driver.send_special(SpecialCommand.EXIT_MOTOR_MODE)
+        motor.send_disable()
     time.sleep(0.002)
-    with contextlib.suppress(BusFaultError):
-        _discard(bus, [])
+    port.drain_quietly()

@@ -45,9 +45,9 @@ from typing import Final
 import can
 
 from controller.config import CanConfig, Config
-from controller.hardware.ak80_9 import AK80Driver, MotorFault, MotorState
 from controller.hardware.bus_faults import bus_lost_reason
-from controller.hardware.wiring import limits_from_config
+from controller.hardware.motor import Motor, MotorFault, MotorState
+from controller.hardware.wiring import motors_from_config
 
 log = logging.getLogger(__name__)
 
@@ -242,12 +242,7 @@ class BusKeeper:
     def _ask(self, bus: can.BusABC, stop: threading.Event) -> None:
         continuity = self.continuity
         assert continuity is not None
-        motors = self.cfg.motors
-        limits = limits_from_config(motors)
-        drivers = [
-            AK80Driver(bus, motor_id, limits, reply_timeout_s=motors.reply_timeout_s)
-            for motor_id in motors.ids
-        ]
+        drivers = motors_from_config(bus, self.cfg.motors)
         period_s = 1.0 / POLL_HZ
         quiet_until = [0.0 for _ in drivers]
         next_s = time.monotonic()
@@ -279,7 +274,7 @@ def _open_bus(bus_cfg: CanConfig) -> can.BusABC:
     return open_bus(bus_cfg, timeout_s=5.0)
 
 
-def _foreign_command(msg: can.Message, drivers: list[AK80Driver]) -> int | None:
+def _foreign_command(msg: can.Message, drivers: list[Motor]) -> int | None:
     """The side whose motor another host commands with ``msg`` (a frame on the motor's
     own id that is not its reply; our own frames are not echoed back), else None."""
     if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
@@ -290,7 +285,7 @@ def _foreign_command(msg: can.Message, drivers: list[AK80Driver]) -> int | None:
     return None
 
 
-def _observe(msg: can.Message, drivers: list[AK80Driver], continuity: PositionContinuity) -> None:
+def _observe(msg: can.Message, drivers: list[Motor], continuity: PositionContinuity) -> None:
     for side, driver in enumerate(drivers):
         try:
             state = driver.accept_frame(msg)

@@ -1,4 +1,8 @@
-"""A simulated CubeMars AK80-9 that answers the real MIT-mode CAN frames.
+"""A simulated CubeMars AK-series motor (AK80-9 by default) answering real MIT-mode frames.
+
+The model is its table: pass the :class:`~controller.hardware.motor_models.MitLimits`
+of any model of :data:`~controller.hardware.motor_models.MOTOR_MODELS` (its ranges
+scale the frames, its gear ratio sets a rotor turn) and it behaves as that model.
 
 In simulation this is the motor at each hip: it listens on a python-can bus for frames
 to its id, decodes them with the codec of :mod:`controller.hardware.ak80_9`, applies the
@@ -59,16 +63,15 @@ import can
 
 from controller.hardware.ak80_9 import (
     DEFAULT_HOST_ID,
-    MAX_MOTOR_ID,
     FrameError,
     MitCommand,
     MotorError,
-    MotorState,
     SpecialCommand,
     decode_command,
     encode_reply,
     parse_special,
 )
+from controller.hardware.motor import MotorState, check_motor_id
 from controller.hardware.motor_models import MitLimits
 
 logger = logging.getLogger(__name__)
@@ -149,8 +152,7 @@ class SimulatedAK80:
         servo_mode: bool = False,
         ignores_enter: bool = False,
     ) -> None:
-        if not 1 <= motor_id <= MAX_MOTOR_ID:
-            raise ValueError(f"motor id must be in 1..{MAX_MOTOR_ID}, got {motor_id}")
+        check_motor_id(motor_id)
         if not (math.isfinite(watchdog_timeout_s) and watchdog_timeout_s > 0.0):
             raise ValueError(f"watchdog_timeout_s must be finite and > 0, got {watchdog_timeout_s}")
         self._bus = bus

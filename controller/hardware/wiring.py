@@ -7,10 +7,15 @@ neither the estimator nor torch).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Final
 
+import can
+
 from controller.config import MotorsConfig
+from controller.hardware.ak80_9 import AK80Driver
+from controller.hardware.motor import Motor
 from controller.hardware.motor_models import MitLimits
 
 #: Wait per try for a reply while enabling or bringing up: the first frames through a
@@ -34,3 +39,19 @@ class ExoWiring:
 def limits_from_config(motors: MotorsConfig) -> MitLimits:
     """The MIT ranges ``[motors]`` names (model, firmware) with the model's gear ratio."""
     return motors.limits()
+
+
+def make_motors(
+    bus: can.BusABC, motor_ids: Sequence[int], limits: MitLimits, *, reply_timeout_s: float
+) -> list[Motor]:
+    """The motors with these ids on ``bus`` (left first). Every model of
+    :data:`~controller.hardware.motor_models.MOTOR_MODELS` speaks MIT mode, so one driver
+    serves them all; its ranges come in ``limits``."""
+    return [
+        AK80Driver(bus, motor_id, limits, reply_timeout_s=reply_timeout_s) for motor_id in motor_ids
+    ]
+
+
+def motors_from_config(bus: can.BusABC, motors: MotorsConfig) -> list[Motor]:
+    """The two hip motors ``[motors]`` describes, on ``bus``."""
+    return make_motors(bus, motors.ids, motors.limits(), reply_timeout_s=motors.reply_timeout_s)

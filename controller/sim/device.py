@@ -72,7 +72,8 @@ import can
 import numpy as np
 from numpy.typing import NDArray
 
-from controller.hardware.ak80_9 import DEFAULT_HOST_ID, MAX_MOTOR_ID, SpecialCommand
+from controller.hardware.ak80_9 import DEFAULT_HOST_ID, SpecialCommand
+from controller.hardware.motor import MAX_MOTOR_ID
 from controller.hardware.motor_models import MitLimits
 from controller.hardware.sensors import (
     DEFAULT_LEFT_FOOTSWITCH_ID,

@@ -20,23 +20,25 @@ import pytest
 
 from controller.hardware.ak80_9 import (
     AK80Driver,
-    FaultKind,
     FrameError,
     MitCommand,
     MotorError,
-    MotorFault,
-    MotorState,
     SpecialCommand,
-    collect_replies,
     decode_command,
     decode_reply,
-    discard_stale_frames,
     encode_command,
     encode_reply,
     fault_kind_for_error_code,
     float_to_uint,
     parse_special,
     uint_to_float,
+)
+from controller.hardware.motor import (
+    FaultKind,
+    MotorFault,
+    MotorState,
+    collect_replies,
+    discard_stale_frames,
 )
 from controller.hardware.motor_models import (
     KD_BITS,

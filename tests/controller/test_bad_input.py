@@ -25,13 +25,12 @@ from controller.config import REPO_ROOT, Config, load_config
 from controller.estimator.tcn import TCN
 from controller.exo import CanExoskeleton
 from controller.hardware.ak80_9 import (
-    FaultKind,
     MotorError,
-    MotorState,
     decode_command,
     encode_reply,
     fault_kind_for_error_code,
 )
+from controller.hardware.motor import FaultKind, MotorState
 from controller.hardware.motor_models import MitLimits
 from controller.loop import ControlLoop, LoopSpec
 from controller.sim import gait

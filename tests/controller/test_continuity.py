@@ -19,9 +19,9 @@ import pytest
 
 from controller.config import Config
 from controller.exo import CanExoskeleton
-from controller.hardware.ak80_9 import MotorState
 from controller.hardware.bus_faults import BusFault, BusFaultError
 from controller.hardware.continuity import BusKeeper, PositionContinuity
+from controller.hardware.motor import MotorState
 from controller.hardware.motor_models import MitLimits
 from controller.hardware.sim_motor import SimulatedAK80, SimulatedMotorBus
 
