@@ -1,4 +1,4 @@
-"""The exoskeleton as the loop sees it: two AK80-9 motors and the foot sensors on one CAN bus.
+"""The exoskeleton as the loop sees it: two hip motors and the foot sensors on one CAN bus.
 
 :class:`CanExoskeleton` implements :class:`controller.messages.Exoskeleton` on a python-can
 bus it is given (socketcand to the simulated device, socketcan ``can0`` on a Jetson;
@@ -7,7 +7,9 @@ Each tick the loop calls :meth:`read` - which drains every frame waiting on the 
 without blocking: the motors' replies to the previous tick's commands, error frames, the
 foot sensors' frames and, in simulation, the simulator's true phase - and then
 :meth:`send`, which sends both torque commands in MIT mode (kp = kd = 0: pure torque)
-without waiting.
+without waiting. The motors are :class:`~controller.hardware.motor.Motor` objects of the
+configured model (``[motors] model``), and every exchange with them goes through the
+port (:class:`~controller.hardware.motor.MotorBus`), which names their faults.
 
 Faults are named (:class:`~controller.hardware.bus_faults.BusFault`) and reported in the
 reading as ``"<fault>: <detail>"``, which the loop turns into zero torque: a motor error

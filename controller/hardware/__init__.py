@@ -1,6 +1,9 @@
 """Hardware behind small interfaces, each with a simulated twin that ships in the package.
 
-:mod:`controller.hardware.ak80_9` speaks the CubeMars AK80-9 MIT-mode CAN protocol;
+:mod:`controller.hardware.motor` is the port the rest of the controller talks to the
+motors through (the :class:`~controller.hardware.motor.Motor` protocol and the one
+exchange); :mod:`controller.hardware.motor_models` holds each motor model's table;
+:mod:`controller.hardware.ak80_9` speaks the CubeMars MIT-mode CAN protocol;
 :mod:`controller.hardware.sim_motor` answers the same frames, so the controller runs the
 same driver code against the simulated exoskeleton and the real one.
 :mod:`controller.hardware.sensors` holds the foot sensors' frames,

@@ -26,7 +26,7 @@ k is now current"; the controller records it as ``/sim/truth``, it never feeds t
 estimator).
 
 Note for the controller: sensor frames share the motor channel by default, and
-:func:`controller.hardware.ak80_9.discard_stale_frames` and ``AK80Driver.command`` drop
+:func:`controller.hardware.motor.discard_stale_frames` and ``AK80Driver.command`` drop
 every frame that is not a reply. Read the bus once per tick and route each frame
 (:func:`parse_sensor_frame`, ``AK80Driver.accept_frame``), or set
 ``DeviceSpec.sensor_channel`` to put the force plate on a channel of its own.
