@@ -433,7 +433,7 @@ def _cmd_sim_device(args: argparse.Namespace) -> int:
             right_heel_strike_id=cfg.heel_strikes.right_id,
             left_footswitch_id=cfg.heel_strikes.footswitch_left_id,
             right_footswitch_id=cfg.heel_strikes.footswitch_right_id,
-            gear_ratio=cfg.motors.gear(),
+            motor_limits=cfg.motors.limits(),
             power_up_turns=args.power_up_turns,
             power_cycle_turns=args.power_cycle_turns,
             walk_between_trials=args.walk_between_trials,

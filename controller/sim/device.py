@@ -61,7 +61,7 @@ import sys
 import threading
 import time
 import uuid
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from multiprocessing.context import BaseContext
 from multiprocessing.process import BaseProcess
 from multiprocessing.queues import Queue as MpQueue
@@ -234,7 +234,9 @@ class DeviceSpec:
     #: Output position error after power-up per side, in rotor turns (a motor reports
     #: ``turns * 360 / gear_ratio`` deg extra until set-zero); serve_forever only.
     power_up_turns: tuple[int, int] = (0, 0)
-    gear_ratio: float = 9.0
+    #: The simulated motors' model table (ranges, gear): the one the controller's
+    #: ``[motors]`` names, so both ends pack the frames alike.
+    motor_limits: MitLimits = field(default_factory=MitLimits)
     #: Whole rotor turns each output's reading jumps by when serve_forever's motors are
     #: power-cycled (its ``power_cycle`` flag; ``hipexo sim-device`` on SIGUSR1), and how
     #: long they stay unpowered (:meth:`SimulatedAK80.power_cycle`).
@@ -295,6 +297,10 @@ class DeviceSpec:
             raise ValueError(f"chunk_s must be at least 10 s, got {self.chunk_s}")
         if set(sensor_ids) & {*motor_ids, DEFAULT_HOST_ID}:
             raise ValueError(f"sensor ids {sensor_ids} collide with the motor or host id")
+
+    @property
+    def gear_ratio(self) -> float:
+        return self.motor_limits.gear_ratio
 
     def segment(self) -> Segment:
         return Segment(self.task, self.speed_mps, self.duration_s, incline_deg=self.incline_deg)
@@ -473,7 +479,9 @@ class _Device:
             raise
 
     def _make_motor(self, bus: can.BusABC, side: int, motor_id: int) -> SimulatedAK80:
-        return SimulatedAK80(bus, motor_id, watchdog_timeout_s=self.spec.watchdog_timeout_s)
+        return SimulatedAK80(
+            bus, motor_id, self.spec.motor_limits, watchdog_timeout_s=self.spec.watchdog_timeout_s
+        )
 
     def stop(self) -> None:
         """Power down: motors off, clients disconnected, buses closed. Idempotent."""
@@ -778,7 +786,7 @@ class _ContinuousDevice(_Device):
         return SimulatedAK80(
             bus,
             motor_id,
-            MitLimits(gear_ratio=spec.gear_ratio),
+            spec.motor_limits,
             watchdog_timeout_s=spec.watchdog_timeout_s,
             load=PendulumLoad(rest_rad=standing_rad(spec, side)),
             power_up_offset_rad=spec.power_up_turns[side] * 2.0 * math.pi / spec.gear_ratio,

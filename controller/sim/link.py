@@ -147,6 +147,7 @@ class SimLink:
             seed=plan.seed,
             incline_deg=plan.incline_deg,
             donning=plan.donning,
+            motor_limits=self.cfg.motors.limits(),
         )
         with self._lock:
             alive = [w for w in self._spares if w.process.is_alive()]

@@ -267,3 +267,11 @@ def test_the_exoskeleton_drives_ak70_10_motors_from_config(tmp_path: Path) -> No
             exo.exit()
     finally:
         rig.close()
+
+
+def test_the_simulated_device_takes_the_model_table_the_controller_uses() -> None:
+    from controller.sim.device import DeviceSpec
+
+    spec = DeviceSpec("hemiplegic", 3, "LG", 1.0, 60.0, motor_limits=AK70)
+    assert spec.motor_limits.torque_max_nm == 25.0 and spec.gear_ratio == 10.0
+    assert DeviceSpec("hemiplegic", 3, "LG", 1.0, 60.0).motor_limits == MitLimits()
