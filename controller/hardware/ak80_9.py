@@ -1,4 +1,11 @@
-"""CubeMars AK80-9 in MIT mode: the CAN frame codec and a driver for one motor.
+"""CubeMars AK-series motors in MIT mode: the CAN frame codec and a driver for one motor.
+
+:class:`AK80Driver` is the implementation of :class:`controller.hardware.motor.Motor`
+for every model of :data:`controller.hardware.motor_models.MOTOR_MODELS` (the AK80-9
+this project runs, the AK70-10): the packing and the error codes are the same for all
+of them, only the ranges differ, and those come in as :class:`MitLimits`. The exchange
+(waiting for replies, timeouts, stale frames) is the port's
+(:func:`controller.hardware.motor.collect_replies`); this module writes only the frames.
 
 Where this sits in the data flow: each 100 Hz tick the controller sends one MIT-mode
 command per hip motor and reads each motor's reply, which carries the encoder position
@@ -27,7 +34,7 @@ Protocol (the mini-cheetah packing CubeMars adopted for MIT mode; big-endian bit
     [3]     velocity      hi 8 of 12
     [4]     velocity lo 4 | torque hi 4
     [5]     torque        lo 8 of 12
-    [6]     temperature   raw byte, deg C = raw + AK80Limits.temperature_offset_c
+    [6]     temperature   raw byte, deg C = raw + MitLimits.temperature_offset_c
     [7]     error code    see MotorError
 
   Sources disagree on the arbitration id of the reply (the host id, 0 by default, in
@@ -41,7 +48,7 @@ Protocol (the mini-cheetah packing CubeMars adopted for MIT mode; big-endian bit
 Every field is a linear map of ``[min, max]`` onto ``[0, 2**bits - 1]``. The ranges are
 not fixed by the protocol: CubeMars manuals and firmware releases publish different
 velocity and torque ranges for the same AK80-9, and a wrong range silently scales every
-command. They therefore live in :class:`AK80Limits`, which config provides, rather than
+command. They therefore live in :class:`MitLimits`, which config provides, rather than
 in constants. The encoder rounds to the nearest level
 (the mini-cheetah truncates), so decoding returns the value within half a quantization
 step; values outside the range are clamped, and NaN or infinity raise ``ValueError``
@@ -56,101 +63,39 @@ from __future__ import annotations
 import enum
 import logging
 import math
-import time
-from collections.abc import Sequence
 from dataclasses import dataclass
 from types import TracebackType
-from typing import Any, Final, Self
+from typing import Final, Self
 
 import can
+
+from controller.hardware.motor import (
+    MAX_MOTOR_ID,
+    FaultKind,
+    MotorFault,
+    MotorState,
+    check_motor_id,
+    collect_replies,
+    discard_stale_frames,
+)
+from controller.hardware.motor_models import (
+    KD_BITS,
+    KP_BITS,
+    POSITION_BITS,
+    TORQUE_BITS,
+    VELOCITY_BITS,
+    MitLimits,
+)
 
 logger = logging.getLogger(__name__)
 
 FRAME_LENGTH: Final = 8
-POSITION_BITS: Final = 16
-VELOCITY_BITS: Final = 12
-KP_BITS: Final = 12
-KD_BITS: Final = 12
-TORQUE_BITS: Final = 12
 
 #: Arbitration id the host uses, and on which mini-cheetah-lineage firmware replies.
 DEFAULT_HOST_ID: Final = 0
-#: Largest motor id: the reply carries the id in one byte.
-MAX_MOTOR_ID: Final = 0xFF
-#: Upper bound on frames discarded in one call to :func:`discard_stale_frames`, so a bus
-#: flooded by a babbling node cannot hold the control loop forever.
-MAX_DISCARDED_FRAMES: Final = 1024
-
-
-# --------------------------------------------------------------------------- limits
-
-
-@dataclass(frozen=True)
-class AK80Limits:
-    """Ranges of the MIT-mode fields, which must match the motor's firmware.
-
-    Defaults are the values of the AK80-9 MIT-mode firmware this project targets. Other
-    firmware releases use other ranges (see the module docstring); read them from the
-    motor's manual or its CubeMars configuration tool and put them in config, never edit
-    them here. Position, velocity and torque ranges are symmetric (``±max``); Kp and Kd
-    run from 0 to their maximum. All quantities are on the output shaft.
-    """
-
-    position_max_rad: float = 12.5
-    velocity_max_rad_s: float = 50.0
-    torque_max_nm: float = 18.0
-    kp_max_nm_per_rad: float = 500.0
-    kd_max_nm_s_per_rad: float = 5.0
-    #: Rotor turns per output turn. MIT-mode quantities are output-side already, so the
-    #: codec does not use it; it is kept beside the ranges for rotor-side diagnostics.
-    gear_ratio: float = 9.0
-    #: deg C = raw byte + offset. The CubeMars manual offsets the reply's temperature
-    #: byte by -40 (raw 0..255 -> -40..215 deg C), which is the default here; set 0 for
-    #: firmware that sends plain deg C. A wrong offset shifts over-temperature checks.
-    temperature_offset_c: float = -40.0
-
-    def __post_init__(self) -> None:
-        for name in (
-            "position_max_rad",
-            "velocity_max_rad_s",
-            "torque_max_nm",
-            "kp_max_nm_per_rad",
-            "kd_max_nm_s_per_rad",
-            "gear_ratio",
-        ):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0.0):
-                raise ValueError(f"AK80Limits.{name} must be finite and > 0, got {value!r}")
-        if not math.isfinite(self.temperature_offset_c):
-            raise ValueError("AK80Limits.temperature_offset_c must be finite")
-
-    @property
-    def position_step_rad(self) -> float:
-        return quantization_step(-self.position_max_rad, self.position_max_rad, POSITION_BITS)
-
-    @property
-    def velocity_step_rad_s(self) -> float:
-        return quantization_step(-self.velocity_max_rad_s, self.velocity_max_rad_s, VELOCITY_BITS)
-
-    @property
-    def torque_step_nm(self) -> float:
-        return quantization_step(-self.torque_max_nm, self.torque_max_nm, TORQUE_BITS)
-
-    @property
-    def kp_step_nm_per_rad(self) -> float:
-        return quantization_step(0.0, self.kp_max_nm_per_rad, KP_BITS)
-
-    @property
-    def kd_step_nm_s_per_rad(self) -> float:
-        return quantization_step(0.0, self.kd_max_nm_s_per_rad, KD_BITS)
 
 
 # --------------------------------------------------------------------------- scalar maps
-
-
-def quantization_step(x_min: float, x_max: float, bits: int) -> float:
-    """Distance between two neighbouring levels of a ``bits``-wide field over the range."""
-    return (x_max - x_min) / ((1 << bits) - 1)
 
 
 def float_to_uint(value: float, x_min: float, x_max: float, bits: int) -> int:
@@ -228,21 +173,7 @@ class MitCommand:
     torque_nm: float = 0.0
 
 
-@dataclass(frozen=True)
-class MotorState:
-    """One decoded reply frame."""
-
-    motor_id: int
-    position_rad: float
-    velocity_rad_s: float
-    torque_nm: float
-    temperature_c: float
-    error_code: int = 0
-    #: Receive time of the frame as python-can stamps it (interface clock, seconds).
-    timestamp_s: float = 0.0
-
-
-def encode_command(command: MitCommand, limits: AK80Limits) -> bytes:
+def encode_command(command: MitCommand, limits: MitLimits) -> bytes:
     """Pack a set-point into the 8 data bytes of an MIT-mode command frame.
 
     Raises ``ValueError`` for a non-finite field and for the (absurd) set-point whose
@@ -279,7 +210,7 @@ def encode_command(command: MitCommand, limits: AK80Limits) -> bytes:
     return data
 
 
-def decode_command(data: bytes | bytearray, limits: AK80Limits) -> MitCommand:
+def decode_command(data: bytes | bytearray, limits: MitLimits) -> MitCommand:
     """Unpack an MIT-mode command frame (what the motor, or its simulation, does)."""
     if len(data) != FRAME_LENGTH:
         raise FrameError(f"command frame has {len(data)} bytes, expected {FRAME_LENGTH}")
@@ -301,7 +232,7 @@ def decode_command(data: bytes | bytearray, limits: AK80Limits) -> MitCommand:
     )
 
 
-def encode_reply(state: MotorState, limits: AK80Limits) -> bytes:
+def encode_reply(state: MotorState, limits: MitLimits) -> bytes:
     """Pack a motor state into a reply frame (the motor's side; used by the simulation).
 
     ``timestamp_s`` is not transmitted. Temperature is rounded to a whole degree and
@@ -340,7 +271,7 @@ def encode_reply(state: MotorState, limits: AK80Limits) -> bytes:
 
 
 def decode_reply(
-    data: bytes | bytearray, limits: AK80Limits, *, timestamp_s: float = 0.0
+    data: bytes | bytearray, limits: MitLimits, *, timestamp_s: float = 0.0
 ) -> MotorState:
     """Unpack a reply frame; raises :class:`FrameError` if it is not 8 bytes long."""
     if len(data) != FRAME_LENGTH:
@@ -366,26 +297,6 @@ def decode_reply(
 # --------------------------------------------------------------------------- faults
 
 
-class FaultKind(enum.StrEnum):
-    """Why a motor exchange failed; compares equal to its string value."""
-
-    OVER_TEMPERATURE = "over_temperature"
-    OVER_CURRENT = "over_current"
-    OVER_VOLTAGE = "over_voltage"
-    UNDER_VOLTAGE = "under_voltage"
-    ENCODER_FAULT = "encoder_fault"
-    MOSFET_OVER_TEMPERATURE = "mosfet_over_temperature"
-    MOTOR_LOCK_UP = "motor_lock_up"
-    #: A non-zero error code this module does not know (newer firmware).
-    UNKNOWN_ERROR = "unknown_error"
-    #: No reply from the motor within the reply timeout.
-    TIMEOUT = "timeout"
-    #: A frame on the reply channel that is not a valid reply (length, id in byte 0).
-    MALFORMED_FRAME = "malformed_frame"
-    #: The CAN interface refused to send or receive.
-    BUS_ERROR = "bus_error"
-
-
 _ERROR_CODE_KINDS: Final[dict[int, FaultKind]] = {
     MotorError.OVER_TEMPERATURE: FaultKind.OVER_TEMPERATURE,
     MotorError.OVER_CURRENT: FaultKind.OVER_CURRENT,
@@ -402,63 +313,6 @@ def fault_kind_for_error_code(error_code: int) -> FaultKind | None:
     if error_code == MotorError.NONE:
         return None
     return _ERROR_CODE_KINDS.get(error_code, FaultKind.UNKNOWN_ERROR)
-
-
-class MotorFault(Exception):
-    """A motor exchange failed; the control loop must stop applying torque.
-
-    ``kind`` says why, ``motor_id`` which motor's exchange failed, ``state`` the decoded
-    reply when there was one (an error-code fault still reports position and
-    temperature), ``error_code`` the raw code of an error-code fault.
-    """
-
-    def __init__(
-        self,
-        kind: FaultKind | str,
-        detail: str = "",
-        *,
-        motor_id: int | None = None,
-        state: MotorState | None = None,
-    ) -> None:
-        self.kind = FaultKind(kind)
-        self.detail = detail
-        self.motor_id = motor_id
-        self.state = state
-        self.error_code = state.error_code if state is not None else None
-        where = f"motor {motor_id}: " if motor_id is not None else ""
-        super().__init__(f"{where}{self.kind.value}" + (f": {detail}" if detail else ""))
-
-    def __reduce__(self) -> tuple[Any, ...]:
-        # Keep the keyword-only fields when the fault crosses a process boundary (the
-        # controller reports faults to the supervisor).
-        return (_rebuild_fault, (self.kind.value, self.detail, self.motor_id, self.state))
-
-
-def _rebuild_fault(
-    kind: str, detail: str, motor_id: int | None, state: MotorState | None
-) -> MotorFault:
-    return MotorFault(kind, detail, motor_id=motor_id, state=state)
-
-
-# --------------------------------------------------------------------------- driver
-
-
-def discard_stale_frames(bus: can.BusABC, max_frames: int = MAX_DISCARDED_FRAMES) -> int:
-    """Drop frames already waiting on ``bus``; returns how many were dropped.
-
-    MIT replies carry no sequence number, so a reply that arrived after its exchange
-    timed out would be taken for the answer to the next command. Call this once per
-    tick before sending the tick's commands (:meth:`AK80Driver.command` does it itself).
-    """
-    dropped = 0
-    try:
-        while dropped < max_frames and bus.recv(timeout=0.0) is not None:
-            dropped += 1
-    except can.CanError as error:
-        raise MotorFault(FaultKind.BUS_ERROR, f"receive failed: {error}") from error
-    if dropped:
-        logger.debug("discarded %d stale frame(s)", dropped)
-    return dropped
 
 
 class AK80Driver:
@@ -488,7 +342,7 @@ class AK80Driver:
         self,
         bus: can.BusABC,
         motor_id: int,
-        limits: AK80Limits | None = None,
+        limits: MitLimits | None = None,
         *,
         reply_timeout_s: float = 0.005,
         host_id: int = DEFAULT_HOST_ID,
@@ -497,15 +351,14 @@ class AK80Driver:
         on the wire at 1 Mbit/s; the 5 ms default leaves room for a user-space CAN bridge
         (the simulator's) and stays within half of a 10 ms tick. ``host_id``: the
         arbitration id replies may arrive on besides the motor's own."""
-        if not 1 <= motor_id <= MAX_MOTOR_ID:
-            raise ValueError(f"motor id must be in 1..{MAX_MOTOR_ID}, got {motor_id}")
+        check_motor_id(motor_id)
         if motor_id == host_id:
             raise ValueError(f"motor id {motor_id} equals the host id")
         if not (math.isfinite(reply_timeout_s) and reply_timeout_s > 0.0):
             raise ValueError(f"reply_timeout_s must be finite and > 0, got {reply_timeout_s}")
         self._bus = bus
         self._motor_id = motor_id
-        self._limits = limits if limits is not None else AK80Limits()
+        self._limits = limits if limits is not None else MitLimits()
         self._reply_timeout_s = reply_timeout_s
         self._host_id = host_id
         self._in_motor_mode = False
@@ -524,7 +377,7 @@ class AK80Driver:
         return self._motor_id
 
     @property
-    def limits(self) -> AK80Limits:
+    def limits(self) -> MitLimits:
         return self._limits
 
     @property
@@ -560,6 +413,18 @@ class AK80Driver:
         state = self._special_exchange(SpecialCommand.SET_ZERO)
         logger.info("motor %d zeroed", self._motor_id)
         return state
+
+    def send_enable(self) -> None:
+        """Send the enter-motor-mode frame without waiting."""
+        self.send_special(SpecialCommand.ENTER_MOTOR_MODE)
+
+    def send_disable(self) -> None:
+        """Send the exit-motor-mode frame without waiting."""
+        self.send_special(SpecialCommand.EXIT_MOTOR_MODE)
+
+    def send_set_zero(self) -> None:
+        """Send the set-zero frame without waiting."""
+        self.send_special(SpecialCommand.SET_ZERO)
 
     def send_special(self, special: SpecialCommand) -> None:
         """Send a special frame without waiting (e.g. enter motor mode on both motors,
@@ -622,20 +487,7 @@ class AK80Driver:
         Frames that are not this motor's are skipped (and dropped). Raises
         :class:`MotorFault` on timeout, on a malformed frame and on a non-zero error code.
         """
-        timeout = self._reply_timeout_s if timeout_s is None else timeout_s
-        deadline = time.monotonic() + timeout
-        while True:
-            remaining = deadline - time.monotonic()
-            msg = _recv(self._bus, remaining) if remaining > 0.0 else None
-            if msg is None:
-                raise MotorFault(
-                    FaultKind.TIMEOUT,
-                    f"no reply within {timeout * 1e3:.1f} ms",
-                    motor_id=self._motor_id,
-                )
-            state = self.accept_frame(msg)
-            if state is not None:
-                return state
+        return collect_replies([self], timeout_s)[self._motor_id]
 
     def accept_frame(self, msg: can.Message) -> MotorState | None:
         """Decode ``msg`` if it is this motor's reply; None if it belongs to someone else.
@@ -733,53 +585,3 @@ class AK80Driver:
             raise MotorFault(
                 FaultKind.BUS_ERROR, f"send failed: {error}", motor_id=self._motor_id
             ) from error
-
-
-def _recv(bus: can.BusABC, timeout_s: float) -> can.Message | None:
-    try:
-        return bus.recv(timeout=timeout_s)
-    except (can.CanError, OSError) as error:
-        raise MotorFault(FaultKind.BUS_ERROR, f"receive failed: {error}") from error
-
-
-def collect_replies(
-    drivers: Sequence[AK80Driver], timeout_s: float | None = None
-) -> dict[int, MotorState]:
-    """Read one reply per driver from the bus they share; returns them by motor id.
-
-    For the 100 Hz loop: ``discard_stale_frames(bus)``, ``send_command`` on every
-    driver, then ``collect_replies(drivers)``. Each frame goes to the driver it belongs
-    to, so one motor's reply is never dropped while waiting for another's. The timeout
-    (default: the largest of the drivers' reply timeouts) bounds the whole collection.
-    Raises :class:`MotorFault` on the first fault (for a timeout, naming the first motor
-    that did not answer).
-    """
-    if not drivers:
-        return {}
-    bus = drivers[0].bus
-    if any(driver.bus is not bus for driver in drivers):
-        raise ValueError("collect_replies needs drivers that share one bus object")
-    motor_ids = [driver.motor_id for driver in drivers]
-    if len(set(motor_ids)) != len(motor_ids):
-        raise ValueError(f"duplicate motor ids {motor_ids}")
-    timeout = max(d.reply_timeout_s for d in drivers) if timeout_s is None else timeout_s
-    deadline = time.monotonic() + timeout
-    states: dict[int, MotorState] = {}
-    while len(states) < len(drivers):
-        remaining = deadline - time.monotonic()
-        msg = _recv(bus, remaining) if remaining > 0.0 else None
-        if msg is None:
-            missing = [motor_id for motor_id in motor_ids if motor_id not in states]
-            raise MotorFault(
-                FaultKind.TIMEOUT,
-                f"no reply within {timeout * 1e3:.1f} ms from motor(s) {missing}",
-                motor_id=missing[0],
-            )
-        for driver in drivers:
-            if driver.motor_id in states:
-                continue
-            state = driver.accept_frame(msg)
-            if state is not None:
-                states[driver.motor_id] = state
-                break
-    return states

@@ -7,11 +7,16 @@ neither the estimator nor torch).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Final
 
-from controller.config import FirmwareRanges, MotorsConfig
-from controller.hardware.ak80_9 import AK80Limits
+import can
+
+from controller.config import MotorsConfig
+from controller.hardware.ak80_9 import AK80Driver
+from controller.hardware.motor import Motor
+from controller.hardware.motor_models import MitLimits
 
 #: Wait per try for a reply while enabling or bringing up: the first frames through a
 #: user-space bridge (socketcand) on a busy host can take tens of ms; a real bus answers
@@ -31,15 +36,22 @@ class ExoWiring:
         return cls(motors.left_id, motors.right_id, (motors.direction[0], motors.direction[1]))
 
 
-def limits_from_config(motors: MotorsConfig) -> AK80Limits:
-    """The AK80-9 MIT ranges ``[motors] firmware`` names, with the configured gear ratio."""
-    r: FirmwareRanges = motors.firmware_ranges()
-    return AK80Limits(
-        position_max_rad=r.position_max_rad,
-        velocity_max_rad_s=r.velocity_max_rad_s,
-        torque_max_nm=r.torque_max_nm,
-        kp_max_nm_per_rad=r.kp_max_nm_per_rad,
-        kd_max_nm_s_per_rad=r.kd_max_nm_s_per_rad,
-        gear_ratio=motors.gear_ratio,
-        temperature_offset_c=r.temperature_offset_c,
-    )
+def limits_from_config(motors: MotorsConfig) -> MitLimits:
+    """The MIT ranges ``[motors]`` names (model, firmware) with the model's gear ratio."""
+    return motors.limits()
+
+
+def make_motors(
+    bus: can.BusABC, motor_ids: Sequence[int], limits: MitLimits, *, reply_timeout_s: float
+) -> list[Motor]:
+    """The motors with these ids on ``bus`` (left first). Every model of
+    :data:`~controller.hardware.motor_models.MOTOR_MODELS` speaks MIT mode, so one driver
+    serves them all; its ranges come in ``limits``."""
+    return [
+        AK80Driver(bus, motor_id, limits, reply_timeout_s=reply_timeout_s) for motor_id in motor_ids
+    ]
+
+
+def motors_from_config(bus: can.BusABC, motors: MotorsConfig) -> list[Motor]:
+    """The two hip motors ``[motors]`` describes, on ``bus``."""
+    return make_motors(bus, motors.ids, motors.limits(), reply_timeout_s=motors.reply_timeout_s)

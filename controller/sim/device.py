@@ -26,7 +26,7 @@ k is now current"; the controller records it as ``/sim/truth``, it never feeds t
 estimator).
 
 Note for the controller: sensor frames share the motor channel by default, and
-:func:`controller.hardware.ak80_9.discard_stale_frames` and ``AK80Driver.command`` drop
+:func:`controller.hardware.motor.discard_stale_frames` and ``AK80Driver.command`` drop
 every frame that is not a reply. Read the bus once per tick and route each frame
 (:func:`parse_sensor_frame`, ``AK80Driver.accept_frame``), or set
 ``DeviceSpec.sensor_channel`` to put the force plate on a channel of its own.
@@ -60,7 +60,7 @@ import sys
 import threading
 import time
 import uuid
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from multiprocessing.context import BaseContext
 from multiprocessing.process import BaseProcess
 from multiprocessing.queues import Queue as MpQueue
@@ -72,12 +72,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from controller.gait_events import FootswitchModel
-from controller.hardware.ak80_9 import (
-    DEFAULT_HOST_ID,
-    MAX_MOTOR_ID,
-    AK80Limits,
-    SpecialCommand,
-)
+from controller.hardware.ak80_9 import DEFAULT_HOST_ID, SpecialCommand
+from controller.hardware.motor import MAX_MOTOR_ID
+from controller.hardware.motor_models import MitLimits
 from controller.hardware.sensors import (
     DEFAULT_LEFT_FOOTSWITCH_ID,
     DEFAULT_LEFT_HEEL_STRIKE_ID,
@@ -234,7 +231,9 @@ class DeviceSpec:
     #: Output position error after power-up per side, in rotor turns (a motor reports
     #: ``turns * 360 / gear_ratio`` deg extra until set-zero); serve_forever only.
     power_up_turns: tuple[int, int] = (0, 0)
-    gear_ratio: float = 9.0
+    #: The simulated motors' model table (ranges, gear): the one the controller's
+    #: ``[motors]`` names, so both ends pack the frames alike.
+    motor_limits: MitLimits = field(default_factory=MitLimits)
     #: Whole rotor turns each output's reading jumps by when serve_forever's motors are
     #: power-cycled (its ``power_cycle`` flag; ``hipexo sim-device`` on SIGUSR1), and how
     #: long they stay unpowered (:meth:`SimulatedAK80.power_cycle`).
@@ -299,6 +298,10 @@ class DeviceSpec:
             donning_sd_ms=self.footswitch_donning_sd_ms,
             rate_hz=self.rate_hz,
         )
+
+    @property
+    def gear_ratio(self) -> float:
+        return self.motor_limits.gear_ratio
 
     def segment(self) -> Segment:
         return Segment(self.task, self.speed_mps, self.duration_s, incline_deg=self.incline_deg)
@@ -470,7 +473,9 @@ class _Device:
             raise
 
     def _make_motor(self, bus: can.BusABC, side: int, motor_id: int) -> SimulatedAK80:
-        return SimulatedAK80(bus, motor_id, watchdog_timeout_s=self.spec.watchdog_timeout_s)
+        return SimulatedAK80(
+            bus, motor_id, self.spec.motor_limits, watchdog_timeout_s=self.spec.watchdog_timeout_s
+        )
 
     def stop(self) -> None:
         """Power down: motors off, clients disconnected, buses closed. Idempotent."""
@@ -775,7 +780,7 @@ class _ContinuousDevice(_Device):
         return SimulatedAK80(
             bus,
             motor_id,
-            AK80Limits(gear_ratio=spec.gear_ratio),
+            spec.motor_limits,
             watchdog_timeout_s=spec.watchdog_timeout_s,
             load=PendulumLoad(rest_rad=standing_rad(spec, side)),
             power_up_offset_rad=spec.power_up_turns[side] * 2.0 * math.pi / spec.gear_ratio,

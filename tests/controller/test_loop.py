@@ -14,11 +14,12 @@ import pytest
 from controller.adaptation_worker import serve_adaptation
 from controller.config import REPO_ROOT, load_config
 from controller.estimator.tcn import TCN
-from controller.loop import ControlLoop, LoopSpec, Reading
+from controller.loop import ControlLoop, LoopSpec
 from controller.messages import (
     TELEMETRY_DTYPE,
     AdaptationJob,
     HeelStrikeSource,
+    Reading,
     Shutdown,
     TelemetryBatch,
 )

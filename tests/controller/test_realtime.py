@@ -148,8 +148,8 @@ import json, math, sys, threading, time
 from controller import realtime
 from controller.config import load_config
 from controller.controller_process import load_estimators, run_guarded
-from controller.loop import ControlLoop, LoopSpec, Reading
-from controller.messages import HeelStrikeSource
+from controller.loop import ControlLoop, LoopSpec
+from controller.messages import HeelStrikeSource, Reading
 from controller.spec import TrialSpec
 from controller.tasks import Task
 from controller.torque import TorqueProfiles
