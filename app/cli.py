@@ -16,6 +16,13 @@ from pathlib import Path
 from typing import Any
 
 from controller.config import ConfigError
+from controller.tables import (
+    DEVICE_NAMES,
+    EVALUATION_HEEL_STRIKE_NAMES,
+    HEEL_STRIKE_NAMES,
+    HeelStrikeSource,
+)
+from controller.tasks import TASK_NAMES
 
 
 class UsageError(Exception):
@@ -526,7 +533,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("simulate", help="write a simulated 100 Hz gait recording as CSV")
     p.add_argument("--population", choices=("able-bodied", "hemiplegic"), required=True)
-    p.add_argument("--task", choices=("LG", "RA", "RD"), required=True)
+    p.add_argument("--task", choices=TASK_NAMES, required=True)
     p.add_argument("--speed", type=_positive_float, required=True, metavar="M_S")
     p.add_argument(
         "--incline",
@@ -566,8 +573,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", default=None, metavar="FILE.csv", help="a recording to adapt over")
     p.add_argument(
         "--heel-strikes",
-        choices=("force-plate", "footswitch", "kinematic", "kinematic-calibrated"),
-        default="force-plate",
+        choices=EVALUATION_HEEL_STRIKE_NAMES,
+        default=HeelStrikeSource.FORCE_PLATE.value,
         help="where heel strikes (triggers and labels) come from: the treadmill's force "
         "plate, a heel switch per foot, the hip encoders alone, or the hip encoders "
         "with a per-patient offset from a first-visit footswitch walk",
@@ -599,8 +606,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--heel-strikes",
-        choices=("force-plate", "footswitch", "kinematic", "kinematic-calibrated"),
-        default="force-plate",
+        choices=EVALUATION_HEEL_STRIKE_NAMES,
+        default=HeelStrikeSource.FORCE_PLATE.value,
     )
     p.add_argument(
         "--study",
@@ -619,7 +626,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--device",
-        choices=("sim", "can"),
+        choices=DEVICE_NAMES,
         default=None,
         help="override the config's device (default: the config's, 'sim')",
     )
@@ -630,7 +637,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="the simulated patient (device sim only)",
     )
     p.add_argument("--subject-seed", type=_nonneg_int, default=0, metavar="N")
-    p.add_argument("--task", choices=("LG", "RA", "RD"), required=True)
+    p.add_argument("--task", choices=TASK_NAMES, required=True)
     p.add_argument("--speed", type=_positive_float, required=True, metavar="M_S")
     p.add_argument("--incline", type=float, default=None, metavar="DEG")
     p.add_argument("--duration", type=_positive_float, required=True, metavar="S")
@@ -638,7 +645,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-replay", action="store_true", help="adapt without replay")
     p.add_argument(
         "--heel-strikes",
-        choices=("force-plate", "footswitch", "kinematic"),
+        choices=HEEL_STRIKE_NAMES,
         default=None,
         help="where heel strikes come from (kinematic: the hip encoders alone; default: the "
         "config's [heel_strikes] source)",
@@ -737,7 +744,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=_positive_int, required=True, metavar="N")
     p.add_argument("--population", choices=("able-bodied", "hemiplegic"), default="hemiplegic")
     p.add_argument("--subject-seed", type=_nonneg_int, default=0, metavar="N")
-    p.add_argument("--task", choices=("LG", "RA", "RD"), default="LG")
+    p.add_argument("--task", choices=TASK_NAMES, default="LG")
     p.add_argument("--speed", type=_positive_float, default=1.0, metavar="M_S")
     p.add_argument("--incline", type=float, default=None, metavar="DEG")
     p.add_argument(

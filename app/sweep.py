@@ -53,9 +53,11 @@ from controller.evaluation import (
     summarise,
 )
 from controller.protocol import Protocol, load_protocol
+from controller.tables import HeelStrikeSource
 
 TOP_KEYS = ("subjects", "seeds", "methods", "protocol", "heel_strikes", "grid")
-HEEL_STRIKES = ("force-plate", "kinematic")
+#: The heel-strike sources a grid may sweep (of controller.tables.HeelStrikeSource).
+HEEL_STRIKES = (HeelStrikeSource.FORCE_PLATE.value, HeelStrikeSource.KINEMATIC.value)
 RESULT_COLUMNS = (
     "seed",
     "method",

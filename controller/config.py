@@ -18,6 +18,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
+from controller.tables import DEVICE_NAMES, HEEL_STRIKE_CONFIG_NAMES, HeelStrikeSource
+
 #: Repository root when running from a checkout (configs/ lives beside the packages).
 REPO_ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_CONFIG_PATH = REPO_ROOT / "configs" / "hipexo.toml"
@@ -207,10 +209,6 @@ class MotorsConfig:
         return table[self.firmware]
 
 
-#: Where heel strikes come from; ``kinematic`` uses the hip encoders only.
-HEEL_STRIKE_SOURCES = ("force_plate", "footswitch", "kinematic")
-
-
 @dataclass(frozen=True)
 class HeelStrikesConfig:
     """Heel-strike source and the CAN ids of the foot sensors (standard 11-bit ids).
@@ -228,16 +226,13 @@ class HeelStrikesConfig:
     the two hips does not hold and the fused labels are worse (README, ablations).
     """
 
-    source: str = "force_plate"
+    #: A :class:`~controller.tables.HeelStrikeSource`, TOML-spelt (``force_plate``).
+    source: str = HeelStrikeSource.FORCE_PLATE.config_name
     left_id: int = 0x701
     right_id: int = 0x702
     footswitch_left_id: int = 0x703
     footswitch_right_id: int = 0x704
     contralateral_fusion: bool = False
-
-
-#: Device kinds ``device`` may name (as python-can names its backends).
-DEVICES = ("sim", "can")
 
 
 @dataclass(frozen=True)
@@ -422,8 +417,8 @@ def validate(cfg: Config) -> None:
     for name in ("min_free_mb", "recording_kb_per_s", "reserve_mb"):
         if not getattr(st, name) >= 0:
             raise ConfigError(f"storage.{name} must be >= 0, got {getattr(st, name)}")
-    if cfg.device not in DEVICES:
-        raise ConfigError(f"device must be one of {', '.join(DEVICES)}, got {cfg.device!r}")
+    if cfg.device not in DEVICE_NAMES:
+        raise ConfigError(f"device must be one of {', '.join(DEVICE_NAMES)}, got {cfg.device!r}")
     _validate_can(cfg.can)
     _validate_motors(cfg.motors)
     _validate_heel_strikes(cfg.heel_strikes, cfg.motors)
@@ -559,9 +554,10 @@ def _validate_motors(m: MotorsConfig) -> None:
 
 
 def _validate_heel_strikes(h: HeelStrikesConfig, m: MotorsConfig) -> None:
-    if h.source not in HEEL_STRIKE_SOURCES:
+    if h.source not in HEEL_STRIKE_CONFIG_NAMES:
         raise ConfigError(
-            f"heel_strikes.source must be one of {', '.join(HEEL_STRIKE_SOURCES)}, got {h.source!r}"
+            f"heel_strikes.source must be one of {', '.join(HEEL_STRIKE_CONFIG_NAMES)}, "
+            f"got {h.source!r}"
         )
     ids = {
         "left_id": h.left_id,

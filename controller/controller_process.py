@@ -421,7 +421,7 @@ def make_exoskeleton(
 ) -> CanExoskeleton:
     """The exoskeleton on ``bus``, wired as the config says, with the trial's heel-strike
     source, the visit's standing zero and the motors' position history."""
-    source = plan.heel_strikes.value.replace("-", "_")
+    source = plan.heel_strikes.config_name
     trial_cfg = replace(cfg, heel_strikes=replace(cfg.heel_strikes, source=source))
     exo = CanExoskeleton.from_config(
         bus, trial_cfg, truth_id=DEFAULT_TRUTH_ID if has_truth else None, continuity=continuity

@@ -1,8 +1,9 @@
 """The exoskeleton a runtime drives, chosen by name from the config (``device = ...``).
 
-Like python-can's interface table, :data:`DEVICES` maps a name to the module and class
-that implement it, imported only when that device is chosen: with ``device = "can"``
-nothing of the simulator is imported in any process.
+Like python-can's interface table, :data:`controller.tables.DEVICES` maps a name to the
+module and class that implement it (the one device table: config validation and the
+CLI's choices derive from it), imported only when that device is chosen: with
+``device = "can"`` nothing of the simulator is imported in any process.
 
 A :class:`DeviceLink` lives in the runtime's (supervising) process. Before each trial it
 says how the controller process reaches the bus (a :class:`CanConfig`, picklable); the
@@ -26,6 +27,7 @@ from typing import Any, Final, Protocol
 
 from controller.config import CanConfig, Config
 from controller.messages import TrialPlan
+from controller.tables import DEVICES
 
 #: While no trial (or bring-up step) uses the bus, :class:`CanLink` looks for it this
 #: often, so the page offers Start trial again within seconds of a device coming back
@@ -150,13 +152,6 @@ class CanLink:
     def close(self) -> None:
         self._closed.set()
         self._wake.set()
-
-
-#: Device name -> (module, class), imported lazily.
-DEVICES: Final[dict[str, tuple[str, str]]] = {
-    "sim": ("controller.sim.link", "SimLink"),
-    "can": ("controller.devices", "CanLink"),
-}
 
 
 def make_device(cfg: Config) -> DeviceLink:

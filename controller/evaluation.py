@@ -46,7 +46,6 @@ from controller.estimator.phase import phase_from_cos_sin
 from controller.estimator.tcn import TCN, head_numpy, phase_rmse_pct, stream_features
 from controller.gait_events import (
     HEEL_STRIKE_OFFSET_FILE,
-    HEEL_STRIKE_SOURCES,
     ContraFusion,
     FootswitchModel,
     TimingError,
@@ -60,6 +59,7 @@ from controller.gait_events import (
 from controller.manifold import GaitManifold, cycles_of
 from controller.protocol import PAIR_NAMES, Protocol, TrialSpec, Zeroing, pair_name
 from controller.sim import gait
+from controller.tables import EVALUATION_HEEL_STRIKE_NAMES
 from controller.torque import TorqueProfiles
 
 FloatArray = NDArray[np.float64]
@@ -487,10 +487,9 @@ def heel_strike_labels(
     clinic's loop labels with); a per-patient calibration fits the flexion maximum's
     interval alone, so ``kinematic-calibrated`` labels use that alone.
     """
-    if source not in HEEL_STRIKE_SOURCES:
-        raise ValueError(
-            f"unknown heel-strike source {source!r}; accepted: {', '.join(HEEL_STRIKE_SOURCES)}"
-        )
+    if source not in EVALUATION_HEEL_STRIKE_NAMES:
+        accepted = ", ".join(EVALUATION_HEEL_STRIKE_NAMES)
+        raise ValueError(f"unknown heel-strike source {source!r}; accepted: {accepted}")
     if source == "force-plate":
         return None, None, []
     offsets = list(per_recording) if per_recording is not None else [offset_fraction] * len(recs)

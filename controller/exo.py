@@ -91,6 +91,7 @@ from controller.hardware.sensors import (
 )
 from controller.hardware.wiring import ENABLE_WAIT_S, ExoWiring, limits_from_config
 from controller.loop import Reading
+from controller.tables import HeelStrikeSource
 
 __all__ = ["CanExoskeleton", "ExoWiring", "limits_from_config"]
 
@@ -541,11 +542,11 @@ class CanExoskeleton:
             return False
         source = self.sensors.source
         if isinstance(frame, HeelStrikeFrame):
-            if source == "force_plate":
+            if source is HeelStrikeSource.FORCE_PLATE:
                 strikes[SIDES.index(frame.side)] = True
         elif isinstance(frame, FootswitchFrame):
             s = SIDES.index(frame.side)
-            if frame.contact and not self.contact[s] and source == "footswitch":
+            if frame.contact and not self.contact[s] and source is HeelStrikeSource.FOOTSWITCH:
                 strikes[s] = True
             self.contact[s] = frame.contact
         elif isinstance(frame, TruthFrame):

@@ -456,9 +456,6 @@ def timing_error(
 # --- Non-causal label timing, the able-bodied offset correction, a footswitch ----------
 #: Where ``hipexo`` keeps the fitted MFA-to-heel-contact correction.
 HEEL_STRIKE_OFFSET_FILE = "heel_strike_offset.json"
-#: ``kinematic-calibrated``: kinematic, with the offset fitted per patient and side on
-#: a short first-visit walk against a footswitch (:func:`fit_heel_strike_offset`).
-HEEL_STRIKE_SOURCES = ("force-plate", "footswitch", "kinematic", "kinematic-calibrated")
 
 
 def _zero_phase_lowpass(

@@ -53,6 +53,7 @@ from controller.messages import (
 )
 from controller.safety import InputGuard, InputLimits, InputStatus, TorqueGuard
 from controller.stats import LabelPhaseError, LoopStats
+from controller.tables import HeelStrikeSource
 from controller.torque import TorqueProfiles
 
 FloatArray = NDArray[np.float64]
@@ -89,7 +90,8 @@ class LoopSpec:
     speed_mps: float
     duration_s: float
     adapt: bool = True
-    heel_strikes: str = "force-plate"  # or "footswitch" / "kinematic"
+    #: A :class:`~controller.tables.HeelStrikeSource` value.
+    heel_strikes: str = HeelStrikeSource.FORCE_PLATE.value
     task_label: str = ""
     #: False: a transparent trial - estimation and adaptation run, torque stays zero.
     assist: bool = True
@@ -368,7 +370,7 @@ class ControlLoop:
         return reading
 
     def _heel_strikes(self, reading: Reading, ok: list[bool]) -> tuple[bool, bool]:
-        if self.spec.heel_strikes == "kinematic" and self.detectors is not None:
+        if self.spec.heel_strikes == HeelStrikeSource.KINEMATIC and self.detectors is not None:
             return (
                 bool(ok[0] and self.detectors[0].push(reading.hip_deg[0])),
                 bool(ok[1] and self.detectors[1].push(reading.hip_deg[1])),

@@ -27,6 +27,9 @@ from typing import Any, Final, Protocol, TypeAlias
 import numpy as np
 from numpy.typing import NDArray
 
+# Re-exported: trial plans carry it; the table is controller.tables.
+from controller.tables import HeelStrikeSource as HeelStrikeSource
+
 FloatArray = NDArray[np.float64]
 SIDES: Final = ("left", "right")
 
@@ -70,24 +73,6 @@ class RuntimePhase(enum.StrEnum):
     STARTING = "starting"
     RUNNING = "running"
     STOPPING = "stopping"
-
-
-class HeelStrikeSource(enum.StrEnum):
-    """Where gait events (heel strikes) come from."""
-
-    FORCE_PLATE = "force-plate"
-    FOOTSWITCH = "footswitch"
-    KINEMATIC = "kinematic"
-
-    @classmethod
-    def parse(cls, text: str) -> HeelStrikeSource:
-        """Accept both spellings (``force_plate`` in TOML, ``force-plate`` on the CLI)."""
-        try:
-            return cls(text.replace("_", "-"))
-        except ValueError:
-            accepted = ", ".join(s.value for s in cls)
-            msg = f"heel-strike source must be one of {accepted}, got {text!r}"
-            raise ValueError(msg) from None
 
 
 # --- adaptation -------------------------------------------------------------------------

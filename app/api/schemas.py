@@ -9,6 +9,7 @@ from pydantic import BaseModel, ConfigDict, Field, create_model
 
 from controller.config import ClinicConfig
 from controller.messages import TrialState
+from controller.tables import HEEL_STRIKE_NAMES
 from controller.tasks import TASK_TABLE, Task
 
 
@@ -61,7 +62,7 @@ class _TrialBody(Strict):
         default=True,
         description="false: a transparent trial (estimate and adapt, commanded torque 0)",
     )
-    heel_strikes: Literal["force-plate", "footswitch", "kinematic"] | None = Field(
+    heel_strikes: Literal[*HEEL_STRIKE_NAMES] | None = Field(  # type: ignore[valid-type]
         default=None,
         description="where heel strikes come from for this trial; left out: the configured "
         "[heel_strikes] source",

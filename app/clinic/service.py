@@ -206,7 +206,7 @@ class Clinic(Visits):
     ) -> tuple[float, float] | None:
         from controller.gait_events import task_key
 
-        if heel_strikes != "kinematic":
+        if heel_strikes != HeelStrikeSource.KINEMATIC:
             return None
         row = crud.latest_heel_strike_calibration(
             db=db, subject_id=subject_id, task=task_key(task, speed, incline)
@@ -223,7 +223,7 @@ class Clinic(Visits):
             trial = crud.get_trial(db=db, trial_id=trial_id)
             if trial.state == TrialState.RUNNING:
                 raise crud.Conflict(f"trial {trial_id} is still running", field="trial")
-            if trial.heel_strikes != "footswitch":
+            if trial.heel_strikes != HeelStrikeSource.FOOTSWITCH:
                 raise crud.Conflict(
                     f"trial {trial_id} took its heel strikes from {trial.heel_strikes}; a "
                     "calibration needs a footswitch walk",

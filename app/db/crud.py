@@ -38,6 +38,7 @@ from app.db.models import (
     utcnow,
 )
 from controller.adaptation import SnapshotError, check_snapshot
+from controller.tables import HeelStrikeSource
 
 SUBJECT_CODE_RE = re.compile(r"^[A-Za-z0-9_-]{1,32}$")
 AUDIT_ACTION_RE = re.compile(r"^[a-z][a-z0-9_]{0,31}$")
@@ -330,7 +331,7 @@ def create_trial(
     incline_deg: float,
     adapt: bool,
     replay: bool,
-    heel_strikes: str = "force-plate",
+    heel_strikes: str = HeelStrikeSource.FORCE_PLATE.value,
     assist: bool = True,
 ) -> Trial:
     """A new ``running`` trial in an open session."""

@@ -31,14 +31,17 @@ from sqlalchemy import (
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
 from controller.messages import TrialState
+from controller.tables import HEEL_STRIKE_NAMES, HeelStrikeSource
 from controller.tasks import TASK_NAMES
 
-# Trial states, tasks and heel-strike sources the database accepts: the trial states and
-# tasks are the code base's one enum and one task table.
+# Trial states, tasks and heel-strike sources the database accepts: the code base's trial
+# state enum, task table and heel-strike source table (canonical spelling: the values
+# stored). "simulation" is accepted beside them as it always was (no trial of the clinic
+# writes it; rows that hold it stay valid).
 TRIAL_STATES = tuple(s.value for s in TrialState)
 FINAL_TRIAL_STATES = tuple(s.value for s in TrialState if s.final)
 TASKS = TASK_NAMES
-HEEL_STRIKE_SOURCES = ("force-plate", "footswitch", "kinematic", "simulation")
+HEEL_STRIKE_SOURCES = (*HEEL_STRIKE_NAMES, "simulation")
 
 # Deterministic constraint names, so migrations (and SQLite batch rebuilds) can refer to them.
 NAMING_CONVENTION = {
@@ -164,7 +167,9 @@ class Trial(Base):
     #: False: a transparent trial (estimate and adapt, torque stays zero).
     assist: Mapped[bool] = mapped_column(Boolean, default=True, server_default=text("true"))
     heel_strikes: Mapped[str] = mapped_column(
-        String(32), default="force-plate", server_default="force-plate"
+        String(32),
+        default=HeelStrikeSource.FORCE_PLATE.value,
+        server_default=HeelStrikeSource.FORCE_PLATE.value,
     )
     state: Mapped[str] = mapped_column(String(16), default="running", server_default="running")
     started_at: Mapped[datetime] = mapped_column(default=utcnow)

@@ -37,6 +37,7 @@ from typing import Final, Literal, Protocol
 import can
 
 from controller.config import HeelStrikesConfig
+from controller.tables import HeelStrikeSource
 
 Side = Literal["left", "right"]
 SIDES: Final[tuple[Side, Side]] = ("left", "right")
@@ -96,9 +97,10 @@ class SensorIds:
     right_footswitch_id: int = DEFAULT_RIGHT_FOOTSWITCH_ID
     #: The simulator's truth channel; None on a real bus.
     truth_id: int | None = None
-    #: Which frames become the loop's heel strikes: ``force_plate`` (heel-strike frames),
-    #: ``footswitch`` (contact-on edges) or ``kinematic`` (none: the loop's detectors).
-    source: str = "force_plate"
+    #: Which frames become the loop's heel strikes: ``force-plate`` (heel-strike frames),
+    #: ``footswitch`` (contact-on edges) or ``kinematic`` (none: the loop's detectors);
+    #: either spelling of :class:`HeelStrikeSource` is taken (and kept as the enum).
+    source: HeelStrikeSource = HeelStrikeSource.FORCE_PLATE
 
     def __post_init__(self) -> None:
         ids = [*self.heel_strike_ids, *self.footswitch_ids]
@@ -106,10 +108,7 @@ class SensorIds:
             ids.append(self.truth_id)
         if not all(0 <= i <= MAX_STANDARD_ID for i in ids) or len(set(ids)) != len(ids):
             raise ValueError(f"sensor ids must be distinct standard CAN ids, got {ids}")
-        if self.source not in ("force_plate", "footswitch", "kinematic"):
-            raise ValueError(
-                f"source must be force_plate, footswitch or kinematic, got {self.source!r}"
-            )
+        object.__setattr__(self, "source", HeelStrikeSource.parse(self.source))
 
     @classmethod
     def from_config(cls, cfg: HeelStrikesConfig, *, truth_id: int | None = None) -> SensorIds:
@@ -119,7 +118,7 @@ class SensorIds:
             left_footswitch_id=cfg.footswitch_left_id,
             right_footswitch_id=cfg.footswitch_right_id,
             truth_id=truth_id,
-            source=cfg.source,
+            source=HeelStrikeSource.parse(cfg.source),
         )
 
     @property

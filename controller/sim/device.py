@@ -112,6 +112,7 @@ from controller.sim.gait import (
     make_subject,
     simulate,
 )
+from controller.tables import HeelStrikeSource
 
 logger = logging.getLogger(__name__)
 
@@ -333,7 +334,7 @@ class DeviceSpec:
     def footswitch_ids(self) -> tuple[int, int]:
         return (self.left_footswitch_id, self.right_footswitch_id)
 
-    def sensor_ids(self, source: str = "force_plate") -> SensorIds:
+    def sensor_ids(self, source: str = HeelStrikeSource.FORCE_PLATE) -> SensorIds:
         """The ids of this device's sensor frames, truth included, for the controller."""
         return SensorIds(
             left_heel_strike_id=self.left_heel_strike_id,
@@ -341,7 +342,7 @@ class DeviceSpec:
             left_footswitch_id=self.left_footswitch_id,
             right_footswitch_id=self.right_footswitch_id,
             truth_id=self.truth_id,
-            source=source,
+            source=HeelStrikeSource.parse(source),
         )
 
 
