@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from controller.tables import DEVICE_NAMES, HEEL_STRIKE_CONFIG_NAMES, HeelStrikeSource
+from controller.tasks import TASK_NAMES
 
 #: Repository root when running from a checkout (configs/ lives beside the packages).
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -245,7 +246,8 @@ class ClinicConfig:
     (``torque_limit_nm`` must be <= ``[control] torque_limit_nm``).
     """
 
-    #: (min, max) treadmill speed per task, m/s.
+    #: (min, max) treadmill speed per task, m/s: one ``<task>_speed_mps`` per task of
+    #: :mod:`controller.tasks` (:meth:`speed_field`).
     lg_speed_mps: tuple[float, ...] = (0.2, 1.4)
     ra_speed_mps: tuple[float, ...] = (0.4, 1.0)
     rd_speed_mps: tuple[float, ...] = (0.4, 1.0)
@@ -256,12 +258,16 @@ class ClinicConfig:
     #: Torque limit per joint for clinic trials, N·m.
     torque_limit_nm: float = 15.0
 
+    @staticmethod
+    def speed_field(task: str) -> str:
+        """The field (and ``[clinic]`` key) of a task's speed limits: ``lg_speed_mps``."""
+        return f"{task.lower()}_speed_mps"
+
     def speed_limits(self, task: str) -> tuple[float, float]:
         """(min, max) speed of a task, m/s; ValueError naming the tasks for an unknown one."""
-        table = {"LG": self.lg_speed_mps, "RA": self.ra_speed_mps, "RD": self.rd_speed_mps}
-        if task not in table:
-            raise ValueError(f"task must be one of {', '.join(table)}, got {task!r}")
-        lo, hi = table[task]
+        if task not in TASK_NAMES:
+            raise ValueError(f"task must be one of {', '.join(TASK_NAMES)}, got {task!r}")
+        lo, hi = getattr(self, self.speed_field(task))
         return (lo, hi)
 
 
@@ -393,12 +399,11 @@ def load_config(path: str | Path | None = None) -> Config:
 
 def _validate_clinic(cfg: Config) -> None:
     c = cfg.clinic
-    for task in ("lg", "ra", "rd"):
-        limits = getattr(c, f"{task}_speed_mps")
+    for task in TASK_NAMES:
+        name = c.speed_field(task)
+        limits = getattr(c, name)
         if len(limits) != 2 or not 0 < limits[0] <= limits[1]:
-            raise ConfigError(
-                f"clinic.{task}_speed_mps must be [min, max] with 0 < min <= max, got {limits}"
-            )
+            raise ConfigError(f"clinic.{name} must be [min, max] with 0 < min <= max, got {limits}")
     if not 0 < c.incline_limit_deg <= 15.0:
         raise ConfigError(f"clinic.incline_limit_deg must be in (0, 15], got {c.incline_limit_deg}")
     if not c.max_trial_s > 0:

@@ -34,11 +34,19 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.interpolate import CubicSpline
 
+from controller.tasks import TASK_NAMES, Task
+
 FloatArray = NDArray[np.float64]
 REFERENCE_SPEED_MPS = 1.0
 USER_MASS_KG = 70.0
 ASSIST_FRACTION = 0.2
-TASK_SCALES = {"LG": (1.0, 1.0), "RA": (1.6, 1.2), "RD": (0.7, 1.0)}  # (extension, flexion)
+#: Per task (controller.tasks): (extension, flexion) scale of the reference profile. A
+#: task added to the table without its scales fails the first build, by name.
+TASK_SCALES: dict[Task, tuple[float, float]] = {
+    Task.LG: (1.0, 1.0),
+    Task.RA: (1.6, 1.2),
+    Task.RD: (0.7, 1.0),
+}
 
 
 def build_profiles() -> dict[str, FloatArray]:
@@ -51,9 +59,10 @@ def build_profiles() -> dict[str, FloatArray]:
     extensor = normative.hip_moment_nm_per_kg(phase, REFERENCE_SPEED_MPS)
     flexion_torque = -ASSIST_FRACTION * USER_MASS_KG * extensor
     out = {}
-    for task, (ext, flex) in TASK_SCALES.items():
+    for task in Task:
+        ext, flex = TASK_SCALES[task]
         scale = np.where(flexion_torque < 0.0, ext, flex)
-        out[task] = np.round(flexion_torque * scale, 4)
+        out[task.value] = np.round(flexion_torque * scale, 4)
     return out
 
 
@@ -83,7 +92,7 @@ class TorqueProfiles:
     @functools.cache
     def load(cls, directory: Path, limit_nm: float) -> TorqueProfiles:
         tables = {}
-        for task in ("LG", "RA", "RD"):
+        for task in TASK_NAMES:
             path = directory / f"{task}.csv"
             if not path.exists():
                 raise FileNotFoundError(f"torque profile missing: {path}")

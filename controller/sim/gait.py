@@ -49,10 +49,11 @@ from numpy.typing import NDArray
 from scipy.signal import lfilter
 
 from controller.sim import normative
+from controller.tasks import TASK_NAMES
 
 Population = Literal["able-bodied", "hemiplegic"]
 POPULATIONS: tuple[str, ...] = ("able-bodied", "hemiplegic")
-TASKS: tuple[str, ...] = ("LG", "RA", "RD")
+TASKS: tuple[str, ...] = TASK_NAMES
 RATE_HZ = 100.0
 CSV_HEADER = (
     "time_s",

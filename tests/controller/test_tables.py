@@ -77,3 +77,18 @@ def test_devices_and_tasks_come_from_their_tables() -> None:
         validate(Config(device=name))
     with pytest.raises(ConfigError, match="sim, can"):
         validate(Config(device="usb"))
+
+
+def test_every_task_has_its_clinic_limits_and_its_torque_profile() -> None:
+    from dataclasses import fields
+
+    from controller.config import ClinicConfig
+    from controller.torque import TASK_SCALES, build_profiles
+
+    names = {f.name for f in fields(ClinicConfig)}
+    for task in TASK_NAMES:
+        assert ClinicConfig.speed_field(task) in names
+    assert set(TASK_SCALES) == set(TASK_NAMES)
+    assert tuple(build_profiles()) == TASK_NAMES
+    with pytest.raises(ValueError, match="LG, RA, RD"):
+        ClinicConfig().speed_limits("XX")
