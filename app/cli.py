@@ -525,6 +525,8 @@ def _executor_flags(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from controller.replay import METHODS
+
     parser = argparse.ArgumentParser(
         prog="hipexo",
         description="Online personalization of a bilateral hip exoskeleton.",
@@ -567,8 +569,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--methods",
         default="no_replay,manifold_replay",
         metavar="a,b,...",
-        help="no_replay, no_replay_matched, manifold_replay, random_replay, "
-        "task_label_replay, oracle_replay",
+        help=", ".join(METHODS),
     )
     p.add_argument("--data", default=None, metavar="FILE.csv", help="a recording to adapt over")
     p.add_argument(

@@ -16,26 +16,14 @@ adapter
 5. trains the head alone (Adam, lr 5e-5) on current ∪ replayed data;
 6. rejects an update whose weights are not finite (keeps the last good head).
 
-Methods share this code path and differ only in how replay is chosen:
-``no_replay`` (paper's baseline), ``manifold_replay`` (paper's method),
-``random_replay`` (reservoir of past samples, K drawn at random - the usual
-continual-learning baseline) and ``task_label_replay`` (bins keyed by the true task,
-each holding only that task's newest two cycles). Two fair references:
-
-- ``no_replay_matched``: no replay, but the current two cycles are repeated
-  ``1 + replay_k`` times in the training set, so an update takes as many Adam steps
-  as a manifold-replay update whose K bins are all replayed. Without it part of
-  replay's gain over ``no_replay`` could simply be the five-fold step count.
-- ``oracle_replay``: an informed-replay reference that knows the task (not an upper
-  bound: the head the patient's own data would give is ``head_lstsq_bound`` in the
-  evaluation, :func:`fit_head_lstsq`). Each task keeps a reservoir (Vitter's algorithm
-  R) of ``ORACLE_TASK_CAPACITY`` two-cycle samples covering its whole history; every
-  update ranks the other tasks by the current head's mean RMSE on their reservoir and
-  replays, from each of the ``replay_k`` worst, its worst sample (same RMSE window as
-  the bins). Slots left over (fewer than ``replay_k`` other tasks inside the window)
-  take the next-worst in-window samples of those tasks, then copies of the current
-  data, so its training set always holds ``1 + replay_k`` two-cycle samples: the same
-  Adam steps per update as ``no_replay_matched`` (counted, ``UpdateResult.steps``).
+Methods share this code path and differ only in how replay is chosen: each is a
+strategy in :mod:`controller.replay` (one module per method, the registry the config,
+CLI and evaluation take their choices from): ``no_replay`` (paper's baseline),
+``manifold_replay`` (paper's method), ``random_replay`` (reservoir of past samples, K
+drawn at random - the usual continual-learning baseline) and ``task_label_replay``
+(bins keyed by the true task, each holding only that task's newest two cycles). Two
+fair references: ``no_replay_matched`` (no replay, the current cycles repeated to match
+replay's Adam steps) and ``oracle_replay`` (an informed replay that knows the task).
 
 The stability-plasticity gate (``gate = true``; the paper names suspending adaptation
 as future work, after Johnson et al. 2025, IEEE T-MRB 7:1634, who balance stability and
@@ -74,21 +62,14 @@ from controller.config import AdaptationConfig
 from controller.estimator.phase import cos_sin_from_phase, phase_from_cos_sin, phase_rmse_pct
 from controller.manifold import GaitManifold, cycle_vector, grid_key
 
+# Re-exported: the adapter's callers build samples and read bins and method names here.
+from controller.replay import METHODS as METHODS
+from controller.replay import Bin as Bin
+from controller.replay import Sample as Sample
+from controller.replay import strategy
+from controller.replay.oracle_replay import ORACLE_TASK_CAPACITY as ORACLE_TASK_CAPACITY
+
 FloatArray = NDArray[np.float64]
-#: New methods are appended, so each method's random stream (seeded by its index)
-#: stays what it was.
-METHODS = (
-    "no_replay",
-    "manifold_replay",
-    "random_replay",
-    "task_label_replay",
-    "no_replay_matched",
-    "oracle_replay",
-)
-#: Samples per task in ``oracle_replay``'s reservoir. Manifold replay holds ~25-40 bins
-#: after the paper's six personalization tasks plus a forgetting trial, i.e. ~5-8 per
-#: task; 8 per task gives the oracle at least the label-free method's memory.
-ORACLE_TASK_CAPACITY = 8
 
 SNAPSHOT_MAGIC = b"HIPEXOAS"
 SNAPSHOT_VERSION = 1
@@ -115,20 +96,6 @@ def backward_labels(heel_strikes: NDArray[np.int64], n: int) -> FloatArray:
     for a, b in zip(heel_strikes[:-1], heel_strikes[1:], strict=True):
         out[a:b] = (np.arange(a, b) - a) / (b - a) * 100.0
     return out
-
-
-@dataclass
-class Sample:
-    """Two gait cycles ready for training: features, labels and manifold position."""
-
-    features: NDArray[np.float32]  # (n, C)
-    phase_pct: FloatArray  # (n,)
-    latent: FloatArray  # (3,)
-    task: str = ""  # ground-truth context; used only by task_label_replay and reports
-
-    @property
-    def targets(self) -> FloatArray:
-        return cos_sin_from_phase(self.phase_pct)
 
 
 def make_sample(
@@ -184,16 +151,6 @@ def fit_head_lstsq(
     reg[-1] = 0.0
     theta = np.linalg.solve(gram + np.diag(reg), xa.T @ y)  # (C+1, 2)
     return theta[:-1].T.copy(), theta[-1].copy()
-
-
-@dataclass
-class Bin:
-    key: str
-    sample: Sample
-    opened_at: int
-    replaced_at: int
-    rmse_pct: float = float("nan")
-    replays: int = 0
 
 
 @dataclass
@@ -442,8 +399,7 @@ class SideAdapter:
         side: int = 0,
     ) -> None:
         method = method or cfg.method
-        if method not in METHODS:
-            raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+        self.strategy = strategy(method)
         self.cfg = cfg
         self.method = method
         self.side = side
@@ -458,7 +414,7 @@ class SideAdapter:
         self.reservoir: list[Sample] = []
         self.seen = 0
         self.task_seen: dict[str, int] = {}
-        self.rng = np.random.default_rng([cfg.seed, side, METHODS.index(method)])
+        self.rng = np.random.default_rng([cfg.seed, side, self.strategy.seed_index])
         self._eval = _EvalSet(self.w.shape[1])
         #: Rank bins incrementally (exact within a bounded re-scoring; _EvalSet's doc);
         #: False ranks every bin afresh each update, as Algorithm 1 is written.
@@ -472,102 +428,39 @@ class SideAdapter:
         return phase_rmse_pct(self.predict_phase(sample.features), sample.phase_pct)
 
     # --- the update ---------------------------------------------------------------
-    def _key(self, sample: Sample) -> str:
-        if self.method == "task_label_replay":
-            return sample.task
+    def grid_key(self, sample: Sample) -> str:
+        """The sample's bin on the manifold grid (``"3,-1,11"``)."""
         k = grid_key(sample.latent, self.cfg.grid_pc, self.cfg.grid_duration_s)
         return f"{k[0]},{k[1]},{k[2]}"
 
+    def _key(self, sample: Sample) -> str:
+        return self.strategy.key(self, sample)
+
+    def put_bin(self, key: str, sample: Sample) -> None:
+        """Open bin ``key`` with the sample, or give its bin the newest data."""
+        if key in self.bins:
+            b = self.bins[key]
+            b.sample, b.replaced_at = sample, self.n_adapt
+        else:
+            self.bins[key] = Bin(key, sample, opened_at=self.n_adapt, replaced_at=self.n_adapt)
+        self._eval.put(key, sample)
+
     def _store(self, sample: Sample) -> str | None:
-        if self.method in ("no_replay", "no_replay_matched"):
-            return None
-        if self.method == "random_replay":
-            # Reservoir sampling (Vitter's algorithm R): every sample seen so far is
-            # kept with equal probability capacity/seen.
-            self.seen += 1
-            cap = self.cfg.reservoir_capacity
-            if len(self.reservoir) < cap:
-                self.reservoir.append(sample)
-            else:
-                j = int(self.rng.integers(0, self.seen))
-                if j < cap:
-                    self.reservoir[j] = sample
-            return None
-        if self.n_adapt < self.cfg.binning_after_updates:
-            return None
-        if self.method == "oracle_replay":
-            return self._store_oracle(sample)
-        key = self._key(sample)
-        if key in self.bins:
-            b = self.bins[key]
-            b.sample, b.replaced_at = sample, self.n_adapt
-        else:
-            self.bins[key] = Bin(key, sample, opened_at=self.n_adapt, replaced_at=self.n_adapt)
-        self._eval.put(key, sample)
-        return key
+        return self.strategy.store(self, sample)
 
-    def _store_oracle(self, sample: Sample) -> str | None:
-        """Reservoir per task (algorithm R): every past sample of a task equally likely."""
-        seen = self.task_seen.get(sample.task, 0) + 1
-        self.task_seen[sample.task] = seen
-        held = sum(1 for b in self.bins.values() if b.sample.task == sample.task)
-        if held < ORACLE_TASK_CAPACITY:
-            slot = held
-        else:
-            slot = int(self.rng.integers(0, seen))
-            if slot >= ORACLE_TASK_CAPACITY:
-                return None
-        key = f"{sample.task}#{slot}"
-        if key in self.bins:
-            b = self.bins[key]
-            b.sample, b.replaced_at = sample, self.n_adapt
-        else:
-            self.bins[key] = Bin(key, sample, opened_at=self.n_adapt, replaced_at=self.n_adapt)
-        self._eval.put(key, sample)
-        return key
+    def score_bins(self) -> None:
+        """Every bin's RMSE under the current head (Algorithm 1's full evaluation)."""
+        for key, rmse in self._eval.rmse(self.w, self.b).items():
+            self.bins[key].rmse_pct = rmse
 
-    def _select_oracle(self, task: str) -> list[Bin]:
-        lo, hi = self.cfg.rmse_low_pct, self.cfg.rmse_high_pct
-        k = self.cfg.replay_k
-        by_task: dict[str, list[Bin]] = {}
-        for b in self.bins.values():
-            if b.sample.task != task:
-                by_task.setdefault(b.sample.task, []).append(b)
-        scored = [(float(np.mean([b.rmse_pct for b in bs])), bs) for bs in by_task.values()]
-        scored = [(r, bs) for r, bs in scored if lo < r < hi]
-        scored.sort(key=lambda x: x[0], reverse=True)
-        ranked = [
-            sorted((b for b in bs if lo < b.rmse_pct < hi), key=lambda b: -b.rmse_pct)
-            for _, bs in scored[:k]
-        ]
-        # Round-robin over the worst tasks: each one's worst sample first, then (for
-        # slots still free) their next-worst, so equal steps never favour one task.
-        out: list[Bin] = []
-        depth = 0
-        while len(out) < k and any(depth < len(r) for r in ranked):
-            out.extend(r[depth] for r in ranked if depth < len(r))
-            depth += 1
-        return out[:k]
-
-    def _select_replay(self, current_key: str | None, task: str = "") -> list[Bin]:
-        k = self.cfg.replay_k
-        if self.method in ("no_replay", "no_replay_matched") or k == 0:
-            return []
-        if self.method == "random_replay":
-            n = min(k, len(self.reservoir))
-            idx = self.rng.choice(len(self.reservoir), size=n, replace=False)
-            return [Bin(f"r{i}", self.reservoir[i], 0, 0) for i in idx.tolist()]
-        if self.method == "oracle_replay" or not self.incremental:
-            for key, rmse in self._eval.rmse(self.w, self.b).items():
-                self.bins[key].rmse_pct = rmse
-            if self.method == "oracle_replay":
-                return self._select_oracle(task)
-            return self._select_full(current_key)
+    def rank_bins(self, current_key: str | None) -> list[Bin]:
+        """The ``replay_k`` bins with the highest RMSE in the band, ranked incrementally
+        (:class:`_EvalSet`); bins' RMSEs are their latest scores."""
         # The bin that now holds the current data is already in the training set.
         keys = self._eval.select(
             self.w,
             self.b,
-            k,
+            self.cfg.replay_k,
             self.cfg.rmse_low_pct,
             self.cfg.rmse_high_pct,
             exclude=current_key,
@@ -576,7 +469,12 @@ class SideAdapter:
             self.bins[key].rmse_pct = rmse
         return [self.bins[key] for key in keys]
 
-    def _select_full(self, current_key: str | None) -> list[Bin]:
+    def _select_replay(self, current_key: str | None, task: str = "") -> list[Bin]:
+        if self.cfg.replay_k == 0:
+            return []
+        return self.strategy.select(self, current_key, task)
+
+    def rank_all_bins(self, current_key: str | None) -> list[Bin]:
         """Algorithm 1 as written: every bin ranked afresh (the reference of the tests)."""
         candidates = [
             b
@@ -594,14 +492,7 @@ class SideAdapter:
             return False
         if not current_rmse < cfg.gate_floor_pct:
             return False
-        if self.method in ("no_replay", "no_replay_matched", "random_replay"):
-            return True  # no bins to consult: the current cycles' error decides alone
-        floor = cfg.gate_floor_pct
-        if self.method == "oracle_replay":
-            held = [b for b in self.bins.values() if b.sample.task == sample.task]
-            return bool(held) and all(b.rmse_pct < floor for b in held)
-        known = self.bins.get(self._key(sample))
-        return known is not None and known.rmse_pct < floor
+        return self.strategy.gate_served(self, sample)
 
     def update(self, sample: Sample) -> UpdateResult:
         """One adaptation step on ``sample`` (two cycles); returns what it did."""
@@ -616,7 +507,7 @@ class SideAdapter:
                 latency_ms=(time.perf_counter() - t0) * 1e3,
                 n_update=self.n_adapt,
                 key=key,
-                bins=len(self.bins) if self.method != "random_replay" else len(self.reservoir),
+                bins=self.strategy.buffered(self),
                 replayed=[],
                 replayed_tasks=[],
                 train_samples=0,
@@ -630,11 +521,7 @@ class SideAdapter:
             b.replays += 1
         # no_replay_matched: the current data repeated, one copy per replay slot;
         # oracle_replay: copies fill the slots no other task's sample could take.
-        copies = 1
-        if self.method == "no_replay_matched":
-            copies = 1 + self.cfg.replay_k
-        elif self.method == "oracle_replay":
-            copies = 1 + max(0, self.cfg.replay_k - len(replay))
+        copies = self.strategy.copies(self, len(replay))
         feats = np.concatenate([sample.features] * copies + [b.sample.features for b in replay])
         targets = np.concatenate([sample.targets] * copies + [b.sample.targets for b in replay])
         saved = (
@@ -659,7 +546,7 @@ class SideAdapter:
             latency_ms=(time.perf_counter() - t0) * 1e3,
             n_update=self.n_adapt,
             key=key,
-            bins=len(self.bins) if self.method != "random_replay" else len(self.reservoir),
+            bins=self.strategy.buffered(self),
             replayed=[b.key for b in replay],
             replayed_tasks=[b.sample.task for b in replay],
             train_samples=len(feats),

@@ -449,16 +449,11 @@ def validate(cfg: Config) -> None:
             "equals the window"
         )
     ad = cfg.adaptation
-    methods = (
-        "no_replay",
-        "manifold_replay",
-        "random_replay",
-        "task_label_replay",
-        "no_replay_matched",
-        "oracle_replay",
-    )
-    if ad.method not in methods:
-        raise ConfigError(f"adaptation.method must be one of {', '.join(methods)}")
+    # Imported here: the registry loads numpy, which importing the config need not.
+    from controller.replay import METHODS
+
+    if ad.method not in METHODS:
+        raise ConfigError(f"adaptation.method must be one of {', '.join(METHODS)}")
     if not 0 <= ad.rmse_low_pct < ad.rmse_high_pct:
         raise ConfigError("adaptation.rmse_low_pct must be >= 0 and below rmse_high_pct")
     if not 0 < ad.gate_floor_pct < ad.rmse_high_pct:

@@ -4,6 +4,7 @@ derives from controller.tables (heel-strike sources, devices) or controller.task
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 
 import pytest
 
@@ -92,3 +93,66 @@ def test_every_task_has_its_clinic_limits_and_its_torque_profile() -> None:
     assert tuple(build_profiles()) == TASK_NAMES
     with pytest.raises(ValueError, match="LG, RA, RD"):
         ClinicConfig().speed_limits("XX")
+
+
+def test_the_replay_registry_is_the_one_list_of_methods() -> None:
+    from controller import adaptation, evaluation
+    from controller.replay import METHODS, REPLAY_METHODS
+    from controller.replay.manifold_replay import ManifoldReplay
+
+    # The seed indices are the methods' places in the tuple they replaced: every seeded
+    # result (evaluation, sweep) stays what it was.
+    seeds = {name: cls.seed_index for name, cls in REPLAY_METHODS.items()}
+    assert seeds == {
+        "no_replay": 0,
+        "manifold_replay": 1,
+        "random_replay": 2,
+        "task_label_replay": 3,
+        "no_replay_matched": 4,
+        "oracle_replay": 5,
+    }
+    assert tuple(seeds) == METHODS == adaptation.METHODS
+    assert evaluation.EVAL_METHODS[: len(METHODS)] == METHODS
+    assert REPLAY_METHODS["manifold_replay"] is ManifoldReplay
+    with pytest.raises(ConfigError, match=", ".join(METHODS)):
+        validate(Config(adaptation=replace(Config().adaptation, method="replay_all")))
+    parser = build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    help_text = next(
+        a.help for a in sub.choices["evaluate"]._actions if "--methods" in a.option_strings
+    )
+    assert help_text == ", ".join(METHODS)
+
+
+def test_a_method_is_registered_once_with_its_own_seed_index() -> None:
+    from controller.replay import REPLAY_METHODS, ReplayStrategy, register
+
+    class Twin(ReplayStrategy):
+        name = "manifold_replay"
+        seed_index = 99
+
+    class SameSeed(ReplayStrategy):
+        name = "new_replay"
+        seed_index = 1
+
+    with pytest.raises(ValueError, match="registered twice"):
+        register(Twin)
+    with pytest.raises(ValueError, match="'manifold_replay''s"):
+        register(SameSeed)
+    assert "new_replay" not in REPLAY_METHODS
+
+
+def test_the_adapter_seeds_its_generator_with_the_methods_seed_index() -> None:
+    import numpy as np
+
+    from controller.adaptation import SideAdapter
+    from controller.config import AdaptationConfig
+    from controller.replay import REPLAY_METHODS
+
+    cfg = AdaptationConfig(seed=11)
+    for name, cls in REPLAY_METHODS.items():
+        ad = SideAdapter(cfg, np.zeros((2, 4)), np.zeros(2), method=name, side=1)
+        want = np.random.default_rng([11, 1, cls.seed_index]).integers(0, 2**32, 4)
+        assert (ad.rng.integers(0, 2**32, 4) == want).all()
+    with pytest.raises(ValueError, match="method must be one of no_replay, manifold_replay"):
+        SideAdapter(cfg, np.zeros((2, 4)), np.zeros(2), method="replay_all")
