@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
+import typing
 from datetime import datetime
-from typing import Annotated, Any, Literal, Union
+from typing import TYPE_CHECKING, Annotated, Any, Literal, Union
 
 from pydantic import BaseModel, ConfigDict, Field, create_model
 
+from app.clinic.visits import TrialRow
 from controller.config import ClinicConfig
 from controller.messages import TrialState
 from controller.tables import HEEL_STRIKE_NAMES
@@ -166,35 +169,23 @@ class ValidationProblem(BaseModel):
     errors: list[dict[str, Any]] = []
 
 
-class VisitTrial(BaseModel):
-    """A trial as History lists it."""
+def response_model(row: type[Any], name: str) -> type[BaseModel]:
+    """A response model with a dataclass's fields, in its order and with its types: every
+    field required (a response always holds it), described by its metadata's
+    ``description``. The dataclass stays the one declaration of the row."""
+    hints = typing.get_type_hints(row)
+    fields: dict[str, Any] = {
+        f.name: (hints[f.name], Field(description=f.metadata.get("description")))
+        for f in dataclasses.fields(row)
+    }
+    model: type[BaseModel] = create_model(name, __doc__=row.__doc__, **fields)
+    return model
 
-    id: int
-    session_id: int
-    task: Task
-    speed_mps: float
-    incline_deg: float
-    state: TrialState
-    kind: Literal["transparent", "assisted"]
-    started_at: str
-    duration_s: float | None = Field(description="walking time: the loop's ticks at its rate (s)")
-    updates: int | None
-    label_phase_rmse_pct: float | None = Field(
-        description="phase RMSE against the heel-strike labels, last 20 s (%): every device"
-    )
-    torque_label_rmse_nm: float | None = Field(
-        description="commanded torque against the profile at the labelled phase (N·m); "
-        "null for a transparent trial"
-    )
-    bins: int | None = Field(description="bins in the replay buffer at the trial's end")
-    phase_rmse_pct: float | None = Field(
-        description="phase RMSE against the simulator's truth (%): simulation only"
-    )
-    torque_rmse_nm: float | None = Field(
-        description="torque against the profile at the true phase (N·m): simulation only"
-    )
-    recording_id: int | None
-    fault: str | None
+
+if TYPE_CHECKING:
+    VisitTrial = BaseModel
+else:
+    VisitTrial = response_model(TrialRow, "VisitTrial")
 
 
 class BringUpPublic(BaseModel):

@@ -20,7 +20,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import Any, Final, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -37,6 +37,7 @@ from controller.adaptation import SideAdapter, SnapshotError
 from controller.config import AdaptationConfig
 from controller.messages import SIDES, BinInfo, TrialState, parse_bin_key
 from controller.recording import read_recording
+from controller.tasks import Task
 
 log = logging.getLogger(__name__)
 FloatArray = NDArray[np.float64]
@@ -49,10 +50,12 @@ def _state(text: str) -> TrialState:
 
 
 #: A trial's kind, beside its state everywhere a trial is shown.
-TRANSPARENT, ASSISTED = "transparent", "assisted"
+TrialKind = Literal["transparent", "assisted"]
+TRANSPARENT: Final = "transparent"
+ASSISTED: Final = "assisted"
 
 
-def trial_kind(assist: bool) -> str:
+def trial_kind(assist: bool) -> TrialKind:
     """``"assisted"``, or ``"transparent"`` for a trial that commands no torque."""
     return ASSISTED if assist else TRANSPARENT
 
@@ -75,37 +78,51 @@ def walking_time_s(t: Trial, rate_hz: float) -> float | None:
     return None
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class TrialRow:
-    """One trial as History lists it."""
+    """A trial as History lists it."""
 
+    # The one declaration of a History row: the API's ``VisitTrial`` response model is
+    # built from these fields (app.api.schemas.response_model), each field's
+    # ``description`` its documentation; the order is the API's.
     id: int
     session_id: int
-    task: str
+    task: Task
     speed_mps: float
     incline_deg: float
     state: TrialState
+    kind: TrialKind = ASSISTED
     started_at: str
-    #: Walking time (:func:`walking_time_s`), seconds.
-    duration_s: float | None
+    duration_s: float | None = field(
+        metadata={"description": "walking time: the loop's ticks at its rate (s)"}
+    )
     updates: int | None
-    #: Phase RMSE against truth over the trial's last window, percent: simulation only.
-    phase_rmse_pct: float | None
-    #: Torque RMSE, both legs, commanded against the profile at the true phase (N·m):
-    #: simulation only.
-    torque_rmse_nm: float | None
+    label_phase_rmse_pct: float | None = field(
+        default=None,
+        metadata={
+            "description": "phase RMSE against the heel-strike labels, last 20 s (%): every device"
+        },
+    )
+    torque_label_rmse_nm: float | None = field(
+        default=None,
+        metadata={
+            "description": "commanded torque against the profile at the labelled phase "
+            "(N·m); null for a transparent trial"
+        },
+    )
+    bins: int | None = field(
+        default=None, metadata={"description": "bins in the replay buffer at the trial's end"}
+    )
+    phase_rmse_pct: float | None = field(
+        metadata={"description": "phase RMSE against the simulator's truth (%): simulation only"}
+    )
+    torque_rmse_nm: float | None = field(
+        metadata={
+            "description": "torque against the profile at the true phase (N·m): simulation only"
+        }
+    )
     recording_id: int | None
     fault: str | None
-    #: "transparent" (no torque) or "assisted".
-    kind: str = ASSISTED
-    #: Phase RMSE against the retrospective heel-strike labels the adaptation trains on,
-    #: over the trial's last window, percent: what a real device has.
-    label_phase_rmse_pct: float | None = None
-    #: Torque tracking, both legs: commanded against the assistance profile at the
-    #: heel-strike-labelled phase (N·m); None for a transparent trial (no torque).
-    torque_label_rmse_nm: float | None = None
-    #: Bins in the replay buffer at the trial's end.
-    bins: int | None = None
 
     @property
     def simulated(self) -> bool:
@@ -674,7 +691,7 @@ class Visits:
         return TrialRow(
             id=t.id,
             session_id=t.session_id,
-            task=t.task,
+            task=Task(t.task),
             speed_mps=t.speed_mps,
             incline_deg=t.incline_deg,
             state=_state(t.state),

@@ -156,3 +156,33 @@ def test_the_adapter_seeds_its_generator_with_the_methods_seed_index() -> None:
         assert (ad.rng.integers(0, 2**32, 4) == want).all()
     with pytest.raises(ValueError, match="method must be one of no_replay, manifold_replay"):
         SideAdapter(cfg, np.zeros((2, 4)), np.zeros(2), method="replay_all")
+
+
+def test_the_history_row_is_declared_once() -> None:
+    from dataclasses import asdict, fields
+
+    from app.api.schemas import VisitTrial
+    from app.clinic.visits import TrialRow
+
+    names = [f.name for f in fields(TrialRow)]
+    assert list(VisitTrial.model_fields) == names
+    schema = VisitTrial.model_json_schema()
+    assert schema["required"] == names and schema["description"] == TrialRow.__doc__
+    assert "walking time" in schema["properties"]["duration_s"]["description"]
+    row = TrialRow(
+        id=1,
+        session_id=2,
+        task="RA",
+        speed_mps=0.8,
+        incline_deg=5.0,
+        state="completed",
+        started_at="2026-01-01 10:00",
+        duration_s=60.0,
+        updates=3,
+        phase_rmse_pct=None,
+        torque_rmse_nm=None,
+        recording_id=None,
+        fault=None,
+    )
+    body = VisitTrial.model_validate(asdict(row)).model_dump(mode="json")
+    assert body == {**asdict(row), "kind": "assisted"}
