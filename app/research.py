@@ -37,6 +37,7 @@ from controller.evaluation import (
 )
 from controller.protocol import Protocol, load_protocol
 from controller.sim import gait
+from controller.tables import HeelStrikeSource
 
 
 class ResearchError(Exception):
@@ -75,7 +76,7 @@ def _collect(
     models_dir: Path,
     quiet: bool,
     desc: str,
-    heel_strikes: str = "force-plate",
+    heel_strikes: str = HeelStrikeSource.FORCE_PLATE.value,
     executor: Executor | None = None,
 ) -> list[SubjectOutcome]:
     """Every subject's outcome; the bar counts (subject, method) runs across the cluster."""
@@ -120,7 +121,7 @@ def evaluate_protocol(
     out: Path,
     quiet: bool,
     command: str,
-    heel_strikes: str = "force-plate",
+    heel_strikes: str = HeelStrikeSource.FORCE_PLATE.value,
     executor: Executor | None = None,
 ) -> dict[str, Any]:
     protocol = load_protocol(protocol_name, cfg.resolve(cfg.paths.protocols_dir))
@@ -150,7 +151,7 @@ def evaluate_protocol(
         "subject_seeds": [o.subject for o in outcomes],
         "seed": seed,
         "heel_strikes": heel_strikes,
-        "contralateral_fusion": heel_strikes == "kinematic"
+        "contralateral_fusion": heel_strikes == HeelStrikeSource.KINEMATIC
         and cfg.heel_strikes.contralateral_fusion,
         "heel_strike_timing": pool_timing([e for o in outcomes for e in o.heel_strike_timing]),
         "wall_s": round(wall, 2),
@@ -289,7 +290,7 @@ def sweep(
     quiet: bool,
     executor: Executor | None = None,
     methods: list[str] | None = None,
-    heel_strikes: str = "force-plate",
+    heel_strikes: str = HeelStrikeSource.FORCE_PLATE.value,
     studies: tuple[str, ...] = SWEEP_STUDIES,
 ) -> dict[str, Any]:
     """The paper's parameter study (its Fig. 5): update frequency and replay number K,

@@ -81,7 +81,7 @@ class Grid:
     keys: tuple[str, ...]
     values: tuple[tuple[Any, ...], ...]  # per key
     protocol: str | None = None
-    heel_strikes: str = "force-plate"
+    heel_strikes: str = HeelStrikeSource.FORCE_PLATE.value
 
     def cells(self) -> list[dict[str, Any]]:
         """Every combination of the grid values, the first key varying slowest."""
@@ -139,7 +139,7 @@ def parse_grid(data: dict[str, Any], where: str = "grid file") -> Grid:
     protocol = data.get("protocol")
     if protocol is not None and not isinstance(protocol, str):
         raise ResearchError(f"{where}: protocol must be a name or a TOML path, got {protocol!r}")
-    hs = data.get("heel_strikes", "force-plate")
+    hs = data.get("heel_strikes", HeelStrikeSource.FORCE_PLATE.value)
     if hs not in HEEL_STRIKES:
         raise ResearchError(
             f"{where}: heel_strikes must be one of {', '.join(HEEL_STRIKES)}, got {hs!r}"

@@ -59,7 +59,11 @@ from controller.gait_events import (
 from controller.manifold import GaitManifold, cycles_of
 from controller.protocol import PAIR_NAMES, Protocol, TrialSpec, Zeroing, pair_name
 from controller.sim import gait
-from controller.tables import EVALUATION_HEEL_STRIKE_NAMES
+from controller.tables import (
+    EVALUATION_HEEL_STRIKE_NAMES,
+    KINEMATIC_CALIBRATED,
+    HeelStrikeSource,
+)
 from controller.torque import TorqueProfiles
 
 FloatArray = NDArray[np.float64]
@@ -267,7 +271,7 @@ def prepare_subject(
     protocol: Protocol,
     baseline: Baseline,
     subject_seed: int,
-    heel_strike_source: str = "force-plate",
+    heel_strike_source: str = HeelStrikeSource.FORCE_PLATE.value,
 ) -> PreparedSubject:
     """Simulate the protocol's trials of one subject and compute their frozen features,
     and the heel strikes (triggers, label times, their timing error) of its source."""
@@ -306,7 +310,7 @@ def prepare_subject(
                     vec, dur = cycles_of(r.hip_deg, hs, 0, r.rate_hz)
                     latents[t.spec.name].append(baseline.manifold.latent(vec, dur))
         per_recording = None
-        if heel_strike_source == "kinematic-calibrated":
+        if heel_strike_source == KINEMATIC_CALIBRATED:
             # One calibration per task (first visit), kept for both cases.
             for t in trials:
                 if t.spec.name not in by_task:
@@ -395,7 +399,7 @@ def run_subject(
     subject_seed: int,
     methods: Sequence[str],
     delay_ticks: int = 1,
-    heel_strike_source: str = "force-plate",
+    heel_strike_source: str = HeelStrikeSource.FORCE_PLATE.value,
 ) -> SubjectOutcome:
     prepared = prepare_subject(protocol, baseline, subject_seed, heel_strike_source)
     by_method = {
@@ -490,7 +494,7 @@ def heel_strike_labels(
     if source not in EVALUATION_HEEL_STRIKE_NAMES:
         accepted = ", ".join(EVALUATION_HEEL_STRIKE_NAMES)
         raise ValueError(f"unknown heel-strike source {source!r}; accepted: {accepted}")
-    if source == "force-plate":
+    if source == HeelStrikeSource.FORCE_PLATE:
         return None, None, []
     offsets = list(per_recording) if per_recording is not None else [offset_fraction] * len(recs)
     if len(offsets) != len(recs):
@@ -509,11 +513,11 @@ def heel_strike_labels(
         trig_k, lab_k = [], []
         for s in range(2):
             truth = r.heel_strike_indices(s)
-            if source == "footswitch":
+            if source == HeelStrikeSource.FOOTSWITCH:
                 trig = lab = switch.events(truth, len(r), _seed_for(seed, k, s))
             else:
                 det = detect_heel_strikes(r.hip_deg[:, s], r.rate_hz)
-                fused = fusion if source == "kinematic" else None
+                fused = fusion if source == HeelStrikeSource.KINEMATIC else None
                 lab, trig = refine_heel_strikes(
                     r.hip_deg[:, s],
                     det,
@@ -742,7 +746,7 @@ class Study:
     protocol: Protocol
     models_dir: Path
     delay_ticks: int = 1
-    heel_strikes: str = "force-plate"
+    heel_strikes: str = HeelStrikeSource.FORCE_PLATE.value
     #: ``[heel_strikes] contralateral_fusion``: kinematic labels fused with the other hip.
     contra_fusion: bool = False
 
@@ -855,7 +859,7 @@ def run_protocol(
     models_dir: Path,
     executor: Executor | None = None,
     delay_ticks: int = 1,
-    heel_strikes: str = "force-plate",
+    heel_strikes: str = HeelStrikeSource.FORCE_PLATE.value,
     on_task: Callable[[MethodResult], None] | None = None,
 ) -> Iterator[SubjectOutcome]:
     """Yield each subject's outcome once all its methods finished (in any order).

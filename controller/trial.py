@@ -33,7 +33,7 @@ class TrialRequest:
     incline_deg: float = 0.0
     adapt: bool = True
     replay: bool = True
-    heel_strikes: str = "force-plate"
+    heel_strikes: str = HeelStrikeSource.FORCE_PLATE.value
     seed: int = 0
     subject_code: str = "SIM"
     session_id: str = "0"
