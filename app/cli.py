@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from controller.config import ConfigError
+from controller.replay import METHODS
 from controller.tables import (
     DEVICE_NAMES,
     EVALUATION_HEEL_STRIKE_NAMES,
@@ -525,8 +526,6 @@ def _executor_flags(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from controller.replay import METHODS
-
     parser = argparse.ArgumentParser(
         prog="hipexo",
         description="Online personalization of a bilateral hip exoskeleton.",

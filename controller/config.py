@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
+from controller.replay import METHODS
 from controller.tables import DEVICE_NAMES, HEEL_STRIKE_CONFIG_NAMES, HeelStrikeSource
 from controller.tasks import TASK_NAMES
 
@@ -449,9 +450,6 @@ def validate(cfg: Config) -> None:
             "equals the window"
         )
     ad = cfg.adaptation
-    # Imported here: the registry loads numpy, which importing the config need not.
-    from controller.replay import METHODS
-
     if ad.method not in METHODS:
         raise ConfigError(f"adaptation.method must be one of {', '.join(METHODS)}")
     if not 0 <= ad.rmse_low_pct < ad.rmse_high_pct:

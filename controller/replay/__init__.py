@@ -14,7 +14,8 @@ gate, snapshot); a strategy only decides
   stored data of the current cycles is served already;
 - :meth:`ReplayStrategy.buffered`: how many samples it holds (``UpdateResult.bins``).
 
-A strategy keeps no state of its own: the buffers (``bins``, ``reservoir``,
+The registry imports no numpy (the CLI builds its help from it); the strategies use
+it where they compute. A strategy keeps no state of its own: the buffers (``bins``, ``reservoir``,
 ``task_seen``), the random generator and the ranking live on the adapter, so a snapshot
 holds every method's state in one format.
 
@@ -34,15 +35,13 @@ import pkgutil
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, ClassVar, Final, TypeVar
 
-import numpy as np
-from numpy.typing import NDArray
-
-from controller.estimator.phase import cos_sin_from_phase
-
 if TYPE_CHECKING:
+    import numpy as np
+    from numpy.typing import NDArray
+
     from controller.adaptation import SideAdapter
 
-FloatArray = NDArray[np.float64]
+    FloatArray = NDArray[np.float64]
 
 
 @dataclass
@@ -56,6 +55,8 @@ class Sample:
 
     @property
     def targets(self) -> FloatArray:
+        from controller.estimator.phase import cos_sin_from_phase
+
         return cos_sin_from_phase(self.phase_pct)
 
 

@@ -16,8 +16,6 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-import numpy as np
-
 from controller.replay import Bin, ReplayStrategy, Sample, register
 
 if TYPE_CHECKING:
@@ -52,6 +50,8 @@ class OracleReplay(ReplayStrategy):
         return key
 
     def select(self, ad: SideAdapter, current_key: str | None, task: str) -> list[Bin]:
+        import numpy as np
+
         ad.score_bins()
         lo, hi = ad.cfg.rmse_low_pct, ad.cfg.rmse_high_pct
         k = ad.cfg.replay_k

@@ -186,3 +186,15 @@ def test_the_history_row_is_declared_once() -> None:
     )
     body = VisitTrial.model_validate(asdict(row)).model_dump(mode="json")
     assert body == {**asdict(row), "kind": "assisted"}
+
+
+def test_the_tables_and_the_registry_load_no_numpy() -> None:
+    """The CLI builds its choices and help from them, so they stay light to import."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, app.cli; app.cli.build_parser(); "
+        "assert 'numpy' not in sys.modules, 'numpy imported'"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)
