@@ -19,6 +19,9 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from controller.hardware.motor_models import MOTOR_MODELS, MitLimits, MitRanges, MotorModel
+from controller.replay import METHODS
+from controller.tables import DEVICE_NAMES, HEEL_STRIKE_CONFIG_NAMES, HeelStrikeSource
+from controller.tasks import TASK_NAMES
 
 #: Repository root when running from a checkout (configs/ lives beside the packages).
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -219,10 +222,6 @@ class MotorsConfig:
             raise ConfigError(f"motors firmware {name!r}: {exc}") from exc
 
 
-#: Where heel strikes come from; ``kinematic`` uses the hip encoders only.
-HEEL_STRIKE_SOURCES = ("force_plate", "footswitch", "kinematic")
-
-
 @dataclass(frozen=True)
 class HeelStrikesConfig:
     """Heel-strike source and the CAN ids of the foot sensors (standard 11-bit ids).
@@ -240,16 +239,13 @@ class HeelStrikesConfig:
     the two hips does not hold and the fused labels are worse (README, ablations).
     """
 
-    source: str = "force_plate"
+    #: A :class:`~controller.tables.HeelStrikeSource`, TOML-spelt (``force_plate``).
+    source: str = HeelStrikeSource.FORCE_PLATE.config_name
     left_id: int = 0x701
     right_id: int = 0x702
     footswitch_left_id: int = 0x703
     footswitch_right_id: int = 0x704
     contralateral_fusion: bool = False
-
-
-#: Device kinds ``device`` may name (as python-can names its backends).
-DEVICES = ("sim", "can")
 
 
 @dataclass(frozen=True)
@@ -262,7 +258,8 @@ class ClinicConfig:
     (``torque_limit_nm`` must be <= ``[control] torque_limit_nm``).
     """
 
-    #: (min, max) treadmill speed per task, m/s.
+    #: (min, max) treadmill speed per task, m/s: one ``<task>_speed_mps`` per task of
+    #: :mod:`controller.tasks` (:meth:`speed_field`).
     lg_speed_mps: tuple[float, ...] = (0.2, 1.4)
     ra_speed_mps: tuple[float, ...] = (0.4, 1.0)
     rd_speed_mps: tuple[float, ...] = (0.4, 1.0)
@@ -273,12 +270,16 @@ class ClinicConfig:
     #: Torque limit per joint for clinic trials, N·m.
     torque_limit_nm: float = 15.0
 
+    @staticmethod
+    def speed_field(task: str) -> str:
+        """The field (and ``[clinic]`` key) of a task's speed limits: ``lg_speed_mps``."""
+        return f"{task.lower()}_speed_mps"
+
     def speed_limits(self, task: str) -> tuple[float, float]:
         """(min, max) speed of a task, m/s; ValueError naming the tasks for an unknown one."""
-        table = {"LG": self.lg_speed_mps, "RA": self.ra_speed_mps, "RD": self.rd_speed_mps}
-        if task not in table:
-            raise ValueError(f"task must be one of {', '.join(table)}, got {task!r}")
-        lo, hi = table[task]
+        if task not in TASK_NAMES:
+            raise ValueError(f"task must be one of {', '.join(TASK_NAMES)}, got {task!r}")
+        lo, hi = getattr(self, self.speed_field(task))
         return (lo, hi)
 
 
@@ -410,12 +411,11 @@ def load_config(path: str | Path | None = None) -> Config:
 
 def _validate_clinic(cfg: Config) -> None:
     c = cfg.clinic
-    for task in ("lg", "ra", "rd"):
-        limits = getattr(c, f"{task}_speed_mps")
+    for task in TASK_NAMES:
+        name = c.speed_field(task)
+        limits = getattr(c, name)
         if len(limits) != 2 or not 0 < limits[0] <= limits[1]:
-            raise ConfigError(
-                f"clinic.{task}_speed_mps must be [min, max] with 0 < min <= max, got {limits}"
-            )
+            raise ConfigError(f"clinic.{name} must be [min, max] with 0 < min <= max, got {limits}")
     if not 0 < c.incline_limit_deg <= 15.0:
         raise ConfigError(f"clinic.incline_limit_deg must be in (0, 15], got {c.incline_limit_deg}")
     if not c.max_trial_s > 0:
@@ -434,8 +434,8 @@ def validate(cfg: Config) -> None:
     for name in ("min_free_mb", "recording_kb_per_s", "reserve_mb"):
         if not getattr(st, name) >= 0:
             raise ConfigError(f"storage.{name} must be >= 0, got {getattr(st, name)}")
-    if cfg.device not in DEVICES:
-        raise ConfigError(f"device must be one of {', '.join(DEVICES)}, got {cfg.device!r}")
+    if cfg.device not in DEVICE_NAMES:
+        raise ConfigError(f"device must be one of {', '.join(DEVICE_NAMES)}, got {cfg.device!r}")
     _validate_can(cfg.can)
     _validate_motors(cfg.motors)
     _validate_heel_strikes(cfg.heel_strikes, cfg.motors)
@@ -461,16 +461,8 @@ def validate(cfg: Config) -> None:
             "equals the window"
         )
     ad = cfg.adaptation
-    methods = (
-        "no_replay",
-        "manifold_replay",
-        "random_replay",
-        "task_label_replay",
-        "no_replay_matched",
-        "oracle_replay",
-    )
-    if ad.method not in methods:
-        raise ConfigError(f"adaptation.method must be one of {', '.join(methods)}")
+    if ad.method not in METHODS:
+        raise ConfigError(f"adaptation.method must be one of {', '.join(METHODS)}")
     if not 0 <= ad.rmse_low_pct < ad.rmse_high_pct:
         raise ConfigError("adaptation.rmse_low_pct must be >= 0 and below rmse_high_pct")
     if not 0 < ad.gate_floor_pct < ad.rmse_high_pct:
@@ -569,9 +561,10 @@ def _validate_motors(m: MotorsConfig) -> None:
 
 
 def _validate_heel_strikes(h: HeelStrikesConfig, m: MotorsConfig) -> None:
-    if h.source not in HEEL_STRIKE_SOURCES:
+    if h.source not in HEEL_STRIKE_CONFIG_NAMES:
         raise ConfigError(
-            f"heel_strikes.source must be one of {', '.join(HEEL_STRIKE_SOURCES)}, got {h.source!r}"
+            f"heel_strikes.source must be one of {', '.join(HEEL_STRIKE_CONFIG_NAMES)}, "
+            f"got {h.source!r}"
         )
     ids = {
         "left_id": h.left_id,

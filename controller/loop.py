@@ -58,6 +58,7 @@ from controller.schedule import AdaptationSchedule
 from controller.spec import TrialSpec
 from controller.stats import LabelPhaseError, LoopStats
 from controller.summary import TrialSummary
+from controller.tables import HeelStrikeSource
 from controller.torque import TorqueProfiles
 from controller.workers import parent_alive
 
@@ -380,7 +381,7 @@ class ControlLoop:
         return reading
 
     def _heel_strikes(self, reading: Reading, ok: list[bool]) -> tuple[bool, bool]:
-        if self.spec.heel_strikes == "kinematic" and self.detectors is not None:
+        if self.spec.heel_strikes == HeelStrikeSource.KINEMATIC and self.detectors is not None:
             return (
                 bool(ok[0] and self.detectors[0].push(reading.hip_deg[0])),
                 bool(ok[1] and self.detectors[1].push(reading.hip_deg[1])),

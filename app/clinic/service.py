@@ -191,7 +191,7 @@ class Clinic(Visits):
             trial = crud.get_trial(db=db, trial_id=trial_id)
             if trial.state == TrialState.RUNNING:
                 raise crud.Conflict(f"trial {trial_id} is still running", field="trial")
-            if trial.heel_strikes != "footswitch":
+            if trial.heel_strikes != HeelStrikeSource.FOOTSWITCH:
                 raise crud.Conflict(
                     f"trial {trial_id} took its heel strikes from {trial.heel_strikes}; a "
                     "calibration needs a footswitch walk",
