@@ -45,7 +45,6 @@ from controller.hardware.sensors import DEFAULT_TRUTH_ID
 from controller.loop import ControlLoop, EventSource, LoopSpec
 from controller.messages import (
     Flag,
-    HeelStrikeSource,
     Ready,
     RecvQueue,
     SendQueue,
@@ -59,6 +58,7 @@ from controller.messages import (
 from controller.recording import Recorder, RecordingError, RecordingStats, trial_metadata
 from controller.safety import torque_limit_nm
 from controller.summary import TrialSummary
+from controller.tables import HeelStrikeSource
 from controller.torque import TorqueProfiles
 from controller.workers import parent_alive
 

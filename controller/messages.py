@@ -28,8 +28,7 @@ from typing import TYPE_CHECKING, Any, Final, Protocol, TypeAlias
 import numpy as np
 from numpy.typing import NDArray
 
-# Re-exported: trial plans carry it; the table is controller.tables.
-from controller.tables import HeelStrikeSource as HeelStrikeSource
+from controller.tables import HeelStrikeSource
 
 if TYPE_CHECKING:
     from controller.config import CanConfig

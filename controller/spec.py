@@ -20,7 +20,7 @@ from dataclasses import asdict, dataclass, field, replace
 from typing import Any, Final
 
 from controller.config import ClinicConfig
-from controller.messages import HeelStrikeSource
+from controller.tables import HeelStrikeSource
 from controller.tasks import TASK_TABLE, Task, parse_task
 
 

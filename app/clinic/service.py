@@ -22,9 +22,10 @@ from app.clinic.visits import TorqueReference, Visits
 from app.db import crud
 from app.db.models import Trial
 from app.supervisor import EStopLatched, NotRunning, RuntimeBusy, StartFailed, Supervisor
-from controller.messages import HeelStrikeSource, TrialState
+from controller.messages import TrialState
 from controller.safety import torque_limit_nm
 from controller.spec import TrialSpec, TrialSpecError
+from controller.tables import HeelStrikeSource
 
 __all__ = ["Clinic", "DatabaseUnavailable", "InsufficientStorage", "RuntimeUnavailable"]
 

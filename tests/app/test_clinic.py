@@ -23,9 +23,10 @@ from app.db import crud
 from app.db.engine import make_engine, make_session_factory
 from app.db.migrate import upgrade
 from app.settings import prepare_data_dir, secure_sqlite_file
-from controller.messages import HeelStrikeSource, TrialState
+from controller.messages import TrialState
 from controller.recording import Recorder, part_path, trial_metadata
 from controller.spec import TrialSpec
+from controller.tables import HeelStrikeSource
 from controller.tasks import Task
 
 

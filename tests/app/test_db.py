@@ -29,8 +29,8 @@ from app.db.engine import make_engine, make_session_factory
 from app.db.migrate import current, head, upgrade
 from app.db.models import Base, Snapshot, Trial
 from controller.config import ClinicConfig
-from controller.messages import HeelStrikeSource
 from controller.spec import TrialSpec, TrialSpecError
+from controller.tables import HeelStrikeSource
 from controller.tasks import Task
 from tests.app.conftest import drop_database
 

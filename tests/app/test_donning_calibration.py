@@ -23,10 +23,11 @@ from app.db.migrate import upgrade
 from app.settings import prepare_data_dir, secure_sqlite_file
 from controller.config import Config, load_config
 from controller.gait_events import FootswitchModel, fit_heel_strike_offset, task_key
-from controller.messages import HeelStrikeSource, TrialState
+from controller.messages import TrialState
 from controller.recording import Recorder, trial_metadata
 from controller.sim import gait
 from controller.spec import TrialSpec
+from controller.tables import HeelStrikeSource
 from controller.tasks import Task
 
 

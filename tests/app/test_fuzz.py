@@ -37,8 +37,8 @@ from app.server import create_app
 from app.settings import Settings
 from controller.adaptation import SNAPSHOT_VERSION, SideAdapter, SnapshotError
 from controller.config import AdaptationConfig, load_config
-from controller.messages import HeelStrikeSource
 from controller.spec import TrialSpec
+from controller.tables import HeelStrikeSource
 from controller.tasks import Task
 from tests.app.conftest import TOKEN
 

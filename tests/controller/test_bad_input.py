@@ -33,9 +33,9 @@ from controller.hardware.ak80_9 import (
 from controller.hardware.motor import FaultKind, MotorState
 from controller.hardware.motor_models import MitLimits
 from controller.loop import ControlLoop, LoopSpec
-from controller.messages import HeelStrikeSource
 from controller.sim import gait
 from controller.spec import TrialSpec
+from controller.tables import HeelStrikeSource
 from controller.tasks import Task
 from controller.torque import TorqueProfiles
 

@@ -206,7 +206,8 @@ def test_the_clinic_loop_fuses_only_when_configured_and_never_with_a_calibration
 
     from controller.config import load_config
     from controller.controller_process import label_fusion
-    from controller.messages import HeelStrikeSource, TrialPlan
+    from controller.messages import TrialPlan
+    from controller.tables import HeelStrikeSource
 
     cfg = load_config()
     assert cfg.heel_strikes.contralateral_fusion is False

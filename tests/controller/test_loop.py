@@ -15,17 +15,11 @@ from controller.adaptation_worker import serve_adaptation
 from controller.config import REPO_ROOT, load_config
 from controller.estimator.tcn import TCN
 from controller.loop import ControlLoop, LoopSpec
-from controller.messages import (
-    TELEMETRY_DTYPE,
-    AdaptationJob,
-    HeelStrikeSource,
-    Reading,
-    Shutdown,
-    TelemetryBatch,
-)
+from controller.messages import TELEMETRY_DTYPE, AdaptationJob, Reading, Shutdown, TelemetryBatch
 from controller.safety import TorqueGuard
 from controller.sim import gait
 from controller.spec import TrialSpec
+from controller.tables import HeelStrikeSource
 from controller.tasks import Task
 from controller.torque import TorqueProfiles
 

@@ -25,11 +25,12 @@ import numpy as np
 import pytest
 
 from controller.config import load_config
-from controller.messages import HeelStrikeSource, TrialPlan, TrialStarted, TrialState
+from controller.messages import TrialPlan, TrialStarted, TrialState
 from controller.recording import read_recording
 from controller.runtime import HUNG_AFTER_S, Runtime
 from controller.sim.link import SimLink
 from controller.spec import TrialSpec
+from controller.tables import HeelStrikeSource
 from controller.tasks import Task
 
 pytestmark = pytest.mark.slow

@@ -149,7 +149,8 @@ from controller import realtime
 from controller.config import load_config
 from controller.controller_process import load_estimators, run_guarded
 from controller.loop import ControlLoop, LoopSpec
-from controller.messages import HeelStrikeSource, Reading
+from controller.messages import Reading
+from controller.tables import HeelStrikeSource
 from controller.spec import TrialSpec
 from controller.tasks import Task
 from controller.torque import TorqueProfiles

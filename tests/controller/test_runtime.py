@@ -15,11 +15,12 @@ import pytest
 
 from controller.config import CanConfig, load_config
 from controller.devices import Connection, DeviceStatus, DeviceUnavailable
-from controller.messages import HeelStrikeSource, TrialPlan, TrialStarted, TrialState
+from controller.messages import TrialPlan, TrialStarted, TrialState
 from controller.recording import read_metadata, read_recording
 from controller.runtime import EStopLatched, NotRunning, Runtime, RuntimeBusy, StartFailed
 from controller.sim.link import SimLink
 from controller.spec import TrialSpec
+from controller.tables import HeelStrikeSource
 from controller.tasks import Task
 
 pytestmark = pytest.mark.slow

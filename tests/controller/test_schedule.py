@@ -13,11 +13,12 @@ from controller.estimator.tcn import TCN
 from controller.evaluation import heel_strike_labels, scheduled_updates
 from controller.gait_events import KinematicHeelStrikeDetector, load_heel_strike_offset
 from controller.loop import ControlLoop, LoopSpec, Reading
-from controller.messages import AdaptationJob, HeelStrikeSource
+from controller.messages import AdaptationJob
 from controller.recording import Recorder, read_recording, trial_metadata
 from controller.schedule import AdaptationSchedule, Due
 from controller.sim import gait
 from controller.spec import TrialSpec
+from controller.tables import HeelStrikeSource
 from controller.tasks import Task
 from controller.torque import TorqueProfiles
 

@@ -18,10 +18,10 @@ import pytest
 from controller.config import Config, load_config
 from controller.estimator.tcn import TCN
 from controller.loop import ControlLoop, LoopSpec
-from controller.messages import HeelStrikeSource
 from controller.safety import TorqueGuard, torque_limit_nm
 from controller.sim import gait
 from controller.spec import TrialSpec
+from controller.tables import HeelStrikeSource
 from controller.tasks import Task
 from controller.torque import TorqueProfiles
 from tests.controller.test_loop import MODELS, FakeClock, ScriptedExo
