@@ -40,20 +40,20 @@ import numpy as np
 import torch
 
 from app.executors import LocalExecutor
-from controller.adaptation import Bin, SideAdapter, make_sample
-from controller.canary import (
-    CanaryBatch,
-    run_canary,
-)
-from controller.config import REPO_ROOT, Config
+from controller.adaptation.adapter import Bin, SideAdapter, make_sample
+from controller.control.stats import StreamingHistogram
+from controller.core.config import REPO_ROOT, Config
 from controller.estimator import onnx_backend
 from controller.estimator.frozen import FrozenTCN
 from controller.estimator.runtime import StreamingEstimator, WindowEstimator
 from controller.estimator.tcn import TCN, head_numpy, stream_features
-from controller.evaluation import Baseline, run_protocol
-from controller.protocol import load_protocol
+from controller.research.evaluation import Baseline, run_protocol
+from controller.research.protocol import load_protocol
+from controller.runtime.canary import (
+    CanaryBatch,
+    run_canary,
+)
 from controller.sim import gait
-from controller.stats import StreamingHistogram
 
 #: Per-tick samples kept for the pictures (never written to bench.json).
 Raw = dict[str, dict[str, list[float]]]
@@ -387,9 +387,9 @@ def bench_loop(
     """One real-time trial through the runtime (which runs the canary beside every trial
     and judges the loop's missed deadlines against it), recorded to ``name``.mcap (a
     recording is never overwritten, so each run names its own)."""
-    from controller.spec import TrialSpec
-    from controller.tasks import Task
-    from controller.trial import HeadlessTrial, run_trial
+    from controller.core.spec import TrialSpec
+    from controller.core.tasks import Task
+    from controller.runtime.trial import HeadlessTrial, run_trial
 
     spec = TrialSpec(Task.LG, 1.0)
     req = HeadlessTrial(spec, duration_s, subject_seed=1, seed=1, subject_code="BENCH")

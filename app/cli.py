@@ -15,15 +15,15 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from controller.config import ConfigError
-from controller.replay import METHODS
-from controller.tables import (
+from controller.adaptation.replay import METHODS
+from controller.core.config import ConfigError
+from controller.core.tables import (
     DEVICE_NAMES,
     EVALUATION_HEEL_STRIKE_NAMES,
     HEEL_STRIKE_NAMES,
     HeelStrikeSource,
 )
-from controller.tasks import TASK_NAMES
+from controller.core.tasks import TASK_NAMES
 
 
 class UsageError(Exception):
@@ -97,8 +97,8 @@ def _default_incline(task: str) -> float:
 
 
 def _cmd_train_baseline(args: argparse.Namespace) -> int:
-    from controller.config import load_config
-    from controller.training import TrainingPlan, train_baseline
+    from controller.core.config import load_config
+    from controller.research.training import TrainingPlan, train_baseline
 
     cfg = load_config(args.config)
     plan = TrainingPlan.paper() if not args.quick else TrainingPlan.quick()
@@ -123,8 +123,8 @@ def _executor(args: argparse.Namespace) -> Any:
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from app import research
-    from controller.config import load_config
-    from controller.evaluation import ExecutorError
+    from controller.core.config import load_config
+    from controller.research.evaluation import ExecutorError
 
     cfg = load_config(args.config)
     out = Path(args.out)
@@ -180,8 +180,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
     from app import research
-    from controller.config import load_config
-    from controller.evaluation import ExecutorError
+    from controller.core.config import load_config
+    from controller.research.evaluation import ExecutorError
 
     cfg = load_config(args.config)
     if args.grid:
@@ -217,7 +217,7 @@ def _grid_sweep(args: argparse.Namespace, cfg: Any) -> int:
     import time
 
     from app import research, sweep
-    from controller.evaluation import ExecutorError
+    from controller.research.evaluation import ExecutorError
 
     if args.subjects is not None or args.seed is not None:
         raise UsageError("with --grid, set subjects and seeds in the grid file, not as flags")
@@ -239,9 +239,9 @@ def _cmd_trial(args: argparse.Namespace) -> int:
     import dataclasses
     import json
 
-    from controller.config import load_config
-    from controller.spec import TrialSpec, TrialSpecError
-    from controller.trial import HeadlessTrial, run_trial
+    from controller.core.config import load_config
+    from controller.core.spec import TrialSpec, TrialSpecError
+    from controller.runtime.trial import HeadlessTrial, run_trial
 
     cfg = load_config(args.config)
     if args.device is not None and args.device != cfg.device:
@@ -303,7 +303,7 @@ def _cmd_trial(args: argparse.Namespace) -> int:
 
 def _cmd_bench(args: argparse.Namespace) -> int:
     from app.bench import run_bench
-    from controller.config import load_config
+    from controller.core.config import load_config
 
     cfg = load_config(args.config)
     out = Path(args.out)
@@ -344,7 +344,7 @@ def _cmd_soak(args: argparse.Namespace) -> int:
     import json
 
     from app.soak import soak
-    from controller.config import load_config
+    from controller.core.config import load_config
 
     cfg = load_config(args.config)
     res = soak(cfg, args.minutes, Path(args.out), trial_s=args.trial_s, quiet=args.quiet)
@@ -354,7 +354,7 @@ def _cmd_soak(args: argparse.Namespace) -> int:
 
 
 def _cmd_recover(args: argparse.Namespace) -> int:
-    from controller.recording import recover
+    from controller.recording.recorder import recover
 
     src = Path(args.file)
     if not src.is_file():
@@ -369,7 +369,7 @@ def _cmd_recover(args: argparse.Namespace) -> int:
 
 def _data_dir_and_url(args: argparse.Namespace) -> tuple[Path, str]:
     """The data dir and database URL exactly as ``serve`` would use them (nothing made)."""
-    from controller.config import REPO_ROOT, load_config
+    from controller.core.config import REPO_ROOT, load_config
 
     load_config(args.config)  # the same file serve reads; a broken one is named here too
     data_dir = (Path(args.data_dir) if args.data_dir else REPO_ROOT).resolve()
@@ -428,7 +428,7 @@ def _cmd_sim_device(args: argparse.Namespace) -> int:
     import signal
     import threading
 
-    from controller.config import load_config
+    from controller.core.config import load_config
     from controller.sim.device import DeviceSpec, serve_forever
 
     cfg = load_config(args.config)
@@ -491,7 +491,7 @@ def _cmd_sim_device(args: argparse.Namespace) -> int:
 
 
 def _cmd_hw_check(args: argparse.Namespace) -> int:
-    from controller.config import load_config
+    from controller.core.config import load_config
     from controller.hardware.bringup import BringUpError, Check, hw_check, open_bus
 
     cfg = load_config(args.config)

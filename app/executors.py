@@ -1,6 +1,6 @@
 """Where ``evaluate`` and ``sweep`` run their work: a local process pool or a Ray cluster.
 
-Both implement ``controller.evaluation.Executor``: given a study (protocol, baseline,
+Both implement ``controller.research.evaluation.Executor``: given a study (protocol, baseline,
 heel-strike source), a list of configs and method tasks (config index, subject, method),
 each prepares every subject once (simulated trials and frozen features, the expensive,
 method-independent part) and runs each task on it, yielding results as they finish.
@@ -29,8 +29,8 @@ from collections.abc import Iterator, Sequence
 from types import TracebackType
 from typing import Any
 
-from controller.config import Config
-from controller.evaluation import (
+from controller.core.config import Config
+from controller.research.evaluation import (
     Baseline,
     ExecutorError,
     MethodResult,

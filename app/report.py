@@ -22,8 +22,8 @@ from matplotlib.patches import Ellipse  # noqa: E402
 from scipy import stats  # noqa: E402
 from sklearn.metrics import silhouette_score  # noqa: E402
 
-from controller.evaluation import SubjectOutcome  # noqa: E402
-from controller.protocol import PAIR_NAMES, PAPER_PAIR_IMPROVEMENT_PCT  # noqa: E402
+from controller.research.evaluation import SubjectOutcome  # noqa: E402
+from controller.research.protocol import PAIR_NAMES, PAPER_PAIR_IMPROVEMENT_PCT  # noqa: E402
 
 #: Subjects for whom manifold replay was worse, per forgetting-testing pair (the paper).
 PAPER_SUBJECTS_WORSE: tuple[int, ...] = (1, 3, 0, 5, 0)

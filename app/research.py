@@ -15,10 +15,11 @@ from typing import Any
 import numpy as np
 
 from app import report
-from controller.adaptation import SideAdapter
-from controller.config import Config
+from controller.adaptation.adapter import SideAdapter
+from controller.core.config import Config
+from controller.core.tables import HeelStrikeSource
 from controller.estimator.tcn import head_numpy, phase_rmse_pct, stream_features
-from controller.evaluation import (
+from controller.research.evaluation import (
     EVAL_METHODS,
     REFERENCES,
     Baseline,
@@ -35,9 +36,8 @@ from controller.evaluation import (
     subject_seeds,
     summarise,
 )
-from controller.protocol import Protocol, load_protocol
+from controller.research.protocol import Protocol, load_protocol
 from controller.sim import gait
-from controller.tables import HeelStrikeSource
 
 
 class ResearchError(Exception):

@@ -41,7 +41,7 @@ from app.db.health import check_database
 from app.db.migrate import upgrade
 from app.settings import TOKEN_FILE, Settings, torque_reference
 from app.supervisor import Supervisor, TrialResult
-from controller.tasks import TASK_NAMES
+from controller.core.tasks import TASK_NAMES
 
 log = logging.getLogger(__name__)
 

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from controller.config import REPO_ROOT, Config, ConfigError, load_config
+from controller.core.config import REPO_ROOT, Config, ConfigError, load_config
 
 
 @dataclass(frozen=True)
@@ -87,7 +87,7 @@ class Settings:
 
 def torque_reference(settings: Settings) -> Callable[[str, float, NDArray[np.float64]], Any]:
     """The controller's assistance profiles as a reference torque (for tracking errors)."""
-    from controller.torque import TorqueProfiles
+    from controller.control.torque import TorqueProfiles
 
     cfg = settings.config
     profiles = TorqueProfiles.load(

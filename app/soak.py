@@ -1,6 +1,6 @@
 """``hipexo soak``: back-to-back simulated trials with adaptation, checked for loss and drift.
 
-The trials run in real time on one warm :class:`~controller.runtime.Runtime` (the same
+The trials run in real time on one warm :class:`~controller.runtime.runtime.Runtime` (the same
 processes a clinic day uses: controller and adaptation started once, a simulated
 exoskeleton per trial), cycling through LG, RA and RD. After every trial its recording
 is read back and compared with what the controller says it recorded. Reported: missed
@@ -18,11 +18,11 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from controller.config import Config
-from controller.recording import count_messages
-from controller.spec import TrialSpec
-from controller.tasks import Task
-from controller.trial import HeadlessTrial, run_trials
+from controller.core.config import Config
+from controller.core.spec import TrialSpec
+from controller.core.tasks import Task
+from controller.recording.recorder import count_messages
+from controller.runtime.trial import HeadlessTrial, run_trials
 
 TASKS = (("LG", 1.0, 0.0), ("RA", 0.8, 5.0), ("RD", 0.6, 5.0))
 PROCESSES = ("controller", "adaptation", "server")

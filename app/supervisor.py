@@ -1,4 +1,4 @@
-"""The server's side of the runtime: one warm :class:`~controller.runtime.Runtime`.
+"""The server's side of the runtime: one warm :class:`~controller.runtime.runtime.Runtime`.
 
 What is the server's and lives here: the runtime is opened when the server starts (its
 processes load the models once, in the background, so the server answers at once and
@@ -25,12 +25,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from controller.adaptation import SideAdapter
-from controller.config import Config
-from controller.devices import DeviceLink
-from controller.faults import RuntimeFault
-from controller.messages import TelemetryBatch, TrialPlan, TrialStarted
-from controller.runtime import (
+from controller.adaptation.adapter import SideAdapter
+from controller.core.config import Config
+from controller.core.faults import RuntimeFault
+from controller.core.messages import TelemetryBatch, TrialPlan, TrialStarted
+from controller.core.spec import TrialSpec
+from controller.runtime.devices import DeviceLink
+from controller.runtime.runtime import (
     EStopLatched,
     NotRunning,
     Runtime,
@@ -38,7 +39,6 @@ from controller.runtime import (
     StartFailed,
     TrialResult,
 )
-from controller.spec import TrialSpec
 
 log = logging.getLogger(__name__)
 #: How long a server's shutdown waits for the runtime to finish loading or closing.

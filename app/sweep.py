@@ -40,9 +40,10 @@ from typing import Any
 import numpy as np
 
 from app.research import ResearchError, run_cells
-from controller.adaptation import METHODS
-from controller.config import Config, ConfigError, config_from_dict
-from controller.evaluation import (
+from controller.adaptation.adapter import METHODS
+from controller.core.config import Config, ConfigError, config_from_dict
+from controller.core.tables import HeelStrikeSource
+from controller.research.evaluation import (
     Baseline,
     Executor,
     MethodTask,
@@ -52,11 +53,10 @@ from controller.evaluation import (
     subject_seeds,
     summarise,
 )
-from controller.protocol import Protocol, load_protocol
-from controller.tables import HeelStrikeSource
+from controller.research.protocol import Protocol, load_protocol
 
 TOP_KEYS = ("subjects", "seeds", "methods", "protocol", "heel_strikes", "grid")
-#: The heel-strike sources a grid may sweep (of controller.tables.HeelStrikeSource).
+#: The heel-strike sources a grid may sweep (of controller.core.tables.HeelStrikeSource).
 HEEL_STRIKES = (HeelStrikeSource.FORCE_PLATE.value, HeelStrikeSource.KINEMATIC.value)
 RESULT_COLUMNS = (
     "seed",

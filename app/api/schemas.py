@@ -11,10 +11,10 @@ from typing import TYPE_CHECKING, Annotated, Any, Literal, Union
 from pydantic import BaseModel, ConfigDict, Field, create_model
 
 from app.clinic.visits import TrialRow
-from controller.config import ClinicConfig
-from controller.messages import TrialState
-from controller.spec import TrialSpec
-from controller.tasks import TASK_TABLE, Task
+from controller.core.config import ClinicConfig
+from controller.core.messages import TrialState
+from controller.core.spec import TrialSpec
+from controller.core.tasks import TASK_TABLE, Task
 
 
 class Strict(BaseModel):

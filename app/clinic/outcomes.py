@@ -12,7 +12,7 @@ state and cause from the sidecar rather than "the server stopped".
 
 Applying is idempotent: a sidecar is applied only to a trial the database still holds as
 ``running``. A full disk: the recordings folder's reserve file is released so the sidecar
-and the database find room (:func:`controller.recording.release_reserve`).
+and the database find room (:func:`controller.recording.recorder.release_reserve`).
 """
 
 from __future__ import annotations
@@ -37,9 +37,9 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.clinic.recordings import RecordingStore
 from app.db import crud
 from app.settings import FILE_MODE
-from controller.adaptation import SNAPSHOT_VERSION
-from controller.messages import TrialState
-from controller.recording import release_reserve
+from controller.adaptation.adapter import SNAPSHOT_VERSION
+from controller.core.messages import TrialState
+from controller.recording.recorder import release_reserve
 
 log = logging.getLogger(__name__)
 

@@ -1,7 +1,7 @@
 """The one recording store of the clinic: file names, finishing, recovery, safe lookup.
 
 Every trial's MCAP recording lives in ``<data dir>/recordings/trial-NNNNNN.mcap``; while
-the recorder writes it, it is ``trial-NNNNNN.mcap.part`` (:func:`controller.recording.
+the recorder writes it, it is ``trial-NNNNNN.mcap.part`` (:func:`controller.recording.recorder.
 part_path`). The supervisor asks :meth:`RecordingStore.path_for` where to record,
 :meth:`RecordingStore.finish` once the trial ended (recovering a ``.part`` a dead
 recorder left), and the database keeps the path *relative to the store*, so a data dir
@@ -18,8 +18,8 @@ from pathlib import Path
 
 from app.db import crud
 from app.settings import FILE_MODE
-from controller.config import StorageConfig
-from controller.recording import RESERVE_NAME, make_reserve, part_path, recover
+from controller.core.config import StorageConfig
+from controller.recording.recorder import RESERVE_NAME, make_reserve, part_path, recover
 
 MB = 1024 * 1024
 

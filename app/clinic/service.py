@@ -22,10 +22,10 @@ from app.clinic.visits import TorqueReference, Visits
 from app.db import crud
 from app.db.models import Trial
 from app.supervisor import EStopLatched, NotRunning, RuntimeBusy, StartFailed, Supervisor
-from controller.messages import TrialState
-from controller.safety import torque_limit_nm
-from controller.spec import TrialSpec, TrialSpecError
-from controller.tables import HeelStrikeSource
+from controller.control.safety import torque_limit_nm
+from controller.core.messages import TrialState
+from controller.core.spec import TrialSpec, TrialSpecError
+from controller.core.tables import HeelStrikeSource
 
 __all__ = ["Clinic", "DatabaseUnavailable", "InsufficientStorage", "RuntimeUnavailable"]
 
@@ -174,7 +174,7 @@ class Clinic(Visits):
     def _calibration_for(
         db: Session, subject_id: int, spec: TrialSpec
     ) -> tuple[float, float] | None:
-        from controller.gait_events import task_key
+        from controller.control.gait_events import task_key
 
         if spec.heel_strikes is not HeelStrikeSource.KINEMATIC:
             return None
@@ -186,7 +186,7 @@ class Clinic(Visits):
         """Store the subject's kinematic heel-strike calibration for the trial's task,
         fitted on a finished footswitch trial (its recorded hip angles against its
         footswitch heel strikes); later kinematic trials of that task use it."""
-        from controller.gait_events import calibrate_from_recording, task_key
+        from controller.control.gait_events import calibrate_from_recording, task_key
 
         with self.sessions() as db:
             trial = crud.get_trial(db=db, trial_id=trial_id)

@@ -33,11 +33,11 @@ from app.db import crud
 from app.db.models import AuditLog, Snapshot, Trial
 from app.db.models import Session as Visit
 from app.settings import DIR_MODE, FILE_MODE
-from controller.adaptation import SideAdapter, SnapshotError
-from controller.config import AdaptationConfig
-from controller.messages import SIDES, BinInfo, TrialState, parse_bin_key
-from controller.recording import read_recording
-from controller.tasks import Task
+from controller.adaptation.adapter import SideAdapter, SnapshotError
+from controller.core.config import AdaptationConfig
+from controller.core.messages import SIDES, BinInfo, TrialState, parse_bin_key
+from controller.core.tasks import Task
+from controller.recording.recorder import read_recording
 
 log = logging.getLogger(__name__)
 FloatArray = NDArray[np.float64]

@@ -32,7 +32,7 @@ from typing import Any
 from app.clinic.recordings import sha256_of
 from app.db.health import quick_check, sqlite_path
 from app.settings import DIR_MODE, FILE_MODE
-from controller.recording import RESERVE_NAME
+from controller.recording.recorder import RESERVE_NAME
 
 MANIFEST = "manifest.json"
 FORMAT = "hipexo-backup"

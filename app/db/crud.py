@@ -35,8 +35,8 @@ from app.db.models import (
     Trial,
     utcnow,
 )
-from controller.adaptation import SnapshotError, check_snapshot
-from controller.spec import TrialSpec
+from controller.adaptation.adapter import SnapshotError, check_snapshot
+from controller.core.spec import TrialSpec
 
 SUBJECT_CODE_RE = re.compile(r"^[A-Za-z0-9_-]{1,32}$")
 AUDIT_ACTION_RE = re.compile(r"^[a-z][a-z0-9_]{0,31}$")

@@ -30,9 +30,9 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
-from controller.messages import TrialState
-from controller.tables import HEEL_STRIKE_NAMES, HeelStrikeSource
-from controller.tasks import TASK_NAMES
+from controller.core.messages import TrialState
+from controller.core.tables import HEEL_STRIKE_NAMES, HeelStrikeSource
+from controller.core.tasks import TASK_NAMES
 
 # Trial states, tasks and heel-strike sources the database accepts: the code base's trial
 # state enum, task table and heel-strike source table (canonical spelling: the values
@@ -242,7 +242,7 @@ class Snapshot(Base):
 class HeelStrikeCalibration(Base):
     """A subject's per-task kinematic heel-strike calibration: the interval from the hip
     flexion maximum to heel contact, per side, as a fraction of the stride, fitted on a
-    short first-visit walk against a footswitch (controller.gait_events). Trials with
+    short first-visit walk against a footswitch (controller.control.gait_events). Trials with
     kinematic heel strikes on later visits use the newest row of their task."""
 
     __tablename__ = "heel_strike_calibrations"
@@ -251,7 +251,7 @@ class HeelStrikeCalibration(Base):
     id: Mapped[int] = mapped_column(primary_key=True)
     subject_id: Mapped[int] = mapped_column(ForeignKey("subjects.id"), nullable=False)
     session_id: Mapped[int | None] = mapped_column(ForeignKey("sessions.id"), default=None)
-    #: The task key (e.g. ``LG 0.6``: task and speed, controller.gait_events.task_key).
+    #: The task key (e.g. ``LG 0.6``: task and speed, controller.control.gait_events.task_key).
     task: Mapped[str] = mapped_column(String(32), nullable=False)
     left_offset_fraction: Mapped[float] = mapped_column(Float, nullable=False)
     right_offset_fraction: Mapped[float] = mapped_column(Float, nullable=False)

@@ -7,11 +7,11 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from controller.config import REPO_ROOT
+from controller.core.config import REPO_ROOT
 
 
 def main(argv: list[str] | None = None) -> int:
-    from controller.training import export_frozen_models
+    from controller.research.training import export_frozen_models
 
     args = sys.argv[1:] if argv is None else argv
     if len(args) > 1:

@@ -1,10 +1,10 @@
 """The frozen TCN blocks and head as plain arrays: load and run them without torch.
 
-Training (:mod:`controller.training`) saves each side's model twice: ``left.pt`` /
+Training (:mod:`controller.research.training`) saves each side's model twice: ``left.pt`` /
 ``right.pt`` for torch, and ``left.npz`` / ``right.npz`` written by
 :func:`controller.estimator.tcn.TCN.freeze` + :meth:`FrozenTCN.save`. The ``.npz`` holds
 the state dict's arrays under their torch names and shapes (float32, bit for bit what
-torch holds), the :class:`~controller.config.EstimatorConfig` as JSON and the SHA-256 of
+torch holds), the :class:`~controller.core.config.EstimatorConfig` as JSON and the SHA-256 of
 the ``.pt`` it came from. The controller and adaptation processes load only the ``.npz``
 (:func:`load_frozen_models`), so they never import torch: the paper likewise runs the
 frozen blocks outside the training framework (TensorRT on a Jetson Orin Nano).
@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from controller.config import EstimatorConfig
+from controller.core.config import EstimatorConfig
 from controller.estimator.phase import receptive_field_of, side_inputs
 
 FloatArray = NDArray[np.float64]

@@ -24,8 +24,8 @@ estimator's function depends on:
   updates. Our blocks hold ~800x the head's parameters, not 18x; the 18x figure
   would need a head on ~900 features, which would contradict "80 channels".
 
-Everything is configurable through :class:`controller.config.EstimatorConfig`;
-:func:`controller.config.validate` insists the receptive field equals the window.
+Everything is configurable through :class:`controller.core.config.EstimatorConfig`;
+:func:`controller.core.config.validate` insists the receptive field equals the window.
 
 Ways to run it:
 - :meth:`TCN.features` / :meth:`TCN.forward` on tensors, for training;
@@ -46,7 +46,7 @@ import torch
 from numpy.typing import NDArray
 from torch import nn
 
-from controller.config import EstimatorConfig
+from controller.core.config import EstimatorConfig
 from controller.estimator.frozen import FrozenTCN
 from controller.estimator.phase import (
     circular_error_pct,

@@ -4,7 +4,7 @@
 motors through (the :class:`~controller.hardware.motor.Motor` protocol and the one
 exchange); :mod:`controller.hardware.motor_models` holds each motor model's table;
 :mod:`controller.hardware.ak80_9` speaks the CubeMars MIT-mode CAN protocol;
-:mod:`controller.hardware.sim_motor` answers the same frames, so the controller runs the
+:mod:`controller.sim.sim_motor` answers the same frames, so the controller runs the
 same driver code against the simulated exoskeleton and the real one.
 :mod:`controller.hardware.sensors` holds the foot sensors' frames,
 :mod:`controller.hardware.bus_faults` the ways a CAN bus fails, and

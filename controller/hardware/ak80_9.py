@@ -11,7 +11,7 @@ Where this sits in the data flow: each 100 Hz tick the controller sends one MIT-
 command per hip motor and reads each motor's reply, which carries the encoder position
 and velocity the phase estimator consumes and the torque the motor applied. The same
 frames go to the real motors (socketcan on the target computer) and to
-:class:`controller.hardware.sim_motor.SimulatedAK80`; this module does not know which.
+:class:`controller.sim.sim_motor.SimulatedAK80`; this module does not know which.
 
 Protocol (the mini-cheetah packing CubeMars adopted for MIT mode; big-endian bit fields):
 

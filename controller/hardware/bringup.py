@@ -15,11 +15,11 @@ bus. A lab's procedure:
    position as zero. The AK80-9's output position after power-up is ambiguous by a rotor
    turn (40 deg at 9:1), so this is done at every donning; the exoskeleton refuses to
    enable a motor more than half a rotor turn from its zero
-   (:class:`controller.exo.CanExoskeleton`).
+   (:class:`controller.hardware.exo.CanExoskeleton`).
 4. :func:`direction_check` - per side, a small slow pulse (at most 2 N·m for at most
    0.5 s) with the leg relaxed (patient seated, or standing on the other leg holding the
    rails); the encoder's motion is reported against the commanded direction. The pulse
-   goes through the loop's own :class:`~controller.safety.TorqueGuard` (the clinic's
+   goes through the loop's own :class:`~controller.control.safety.TorqueGuard` (the clinic's
    torque limit, the slew limit, the fade-in and fade-out) and stops at zero torque on the
    tick an E-STOP is seen.
    What it can and cannot show: the motor's encoder and its torque share the motor's
@@ -46,12 +46,12 @@ from typing import Any, Final, Protocol
 
 import can
 
-from controller.config import CanConfig, Config
+from controller.control.safety import TorqueGuard, torque_limit_nm
+from controller.core.config import CanConfig, Config
 from controller.hardware.ak80_9 import fault_kind_for_error_code
 from controller.hardware.bus_faults import BusFault, BusFaultError
 from controller.hardware.motor import Motor, MotorBus, MotorFault, MotorState
 from controller.hardware.wiring import ENABLE_WAIT_S, ExoWiring, motors_from_config
-from controller.safety import TorqueGuard, torque_limit_nm
 
 SIDES: Final = ("left", "right")
 #: A missing interface or channel must be reported within this long.
@@ -321,9 +321,9 @@ def direction_check(
     """A small, slow torque pulse on one hip; the motion's sign against the command.
 
     ``torque_nm`` (hip frame, positive = flexion as configured): at most 2 N·m and at
-    most the torque limit (:func:`~controller.safety.torque_limit_nm`); ``duration_s``: at
+    most the torque limit (:func:`~controller.control.safety.torque_limit_nm`); ``duration_s``: at
     most 0.5 s. Enters motor mode on that motor only, commands the torque through a
-    :class:`~controller.safety.TorqueGuard` at the control rate for ``duration_s`` (fading
+    :class:`~controller.control.safety.TorqueGuard` at the control rate for ``duration_s`` (fading
     in, then out), and always ends with zero torque and the motor out of motor mode.
     ``estop`` set - before or during the pulse - zeroes the torque on that tick and raises
     :class:`StoppedByEStop`. See the module docstring for what the result can show.

@@ -1,6 +1,6 @@
 """The ways a CAN bus to two hip motors fails, each a named fault that ends in zero torque.
 
-Where this sits in the data flow: :class:`controller.exo.CanExoskeleton` classifies what
+Where this sits in the data flow: :class:`controller.hardware.exo.CanExoskeleton` classifies what
 it sees on the bus (error frames, failed sends, missing or implausible replies) into a
 :class:`BusFault`, reports it in the loop's reading (the loop then latches zero torque)
 and raises :class:`BusFaultError` from the enable sequence, so a trial that cannot be

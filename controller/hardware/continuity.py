@@ -3,7 +3,7 @@
 Where this sits in the data flow: the AK80-9 counts whole output turns only while it is
 powered. After a power-up its output position comes from the single-turn rotor encoder
 through the gear, so it may be off by whole rotor turns (40 deg at 9:1). The enable
-check of :class:`controller.exo.CanExoskeleton` therefore compares the first reply's
+check of :class:`controller.hardware.exo.CanExoskeleton` therefore compares the first reply's
 position with the visit's standing zero - which holds only while the patient stands. On
 a running treadmill the patient walks between trials (clinics, and the paper's protocol,
 walk tasks back to back), where a hip angle of 25-30 deg is normal. So the check is made
@@ -44,7 +44,7 @@ from typing import Final
 
 import can
 
-from controller.config import CanConfig, Config
+from controller.core.config import CanConfig, Config
 from controller.hardware.bus_faults import bus_lost_reason
 from controller.hardware.motor import Motor, MotorFault, MotorState
 from controller.hardware.wiring import motors_from_config

@@ -1,6 +1,6 @@
 """The motors behind a port: what a motor does, and the exchange with motors on a bus.
 
-Where this sits in the data flow: the exoskeleton (:class:`controller.exo.CanExoskeleton`,
+Where this sits in the data flow: the exoskeleton (:class:`controller.hardware.exo.CanExoskeleton`,
 the 100 Hz path), bring-up (:mod:`controller.hardware.bringup`) and the motors' position
 history (:mod:`controller.hardware.continuity`) talk to the hip motors only through this
 module. A :class:`Motor` is one motor's protocol - enable, command, read (decode a reply

@@ -4,7 +4,7 @@ Where this sits: ``[motors] model`` names one of :data:`MOTOR_MODELS` (config
 validation and its error messages list these names); ``[motors] firmware`` may name
 another range table (a firmware release of that model with other ranges, defined in
 ``[motors.ranges.NAME]``). The MIT-mode driver (:mod:`controller.hardware.ak80_9`) and
-the simulated motor (:mod:`controller.hardware.sim_motor`) take the resulting
+the simulated motor (:mod:`controller.sim.sim_motor`) take the resulting
 :class:`MitLimits`; nothing else about a model is written anywhere else, so adding a
 CubeMars model that speaks MIT mode is one entry here.
 

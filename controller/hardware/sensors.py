@@ -1,7 +1,7 @@
 """CAN frames of the foot sensors (and of the simulator's truth channel): ids and codecs.
 
 Where this sits in the data flow: besides the two motors' replies, the exoskeleton's bus
-carries gait events from the feet. :class:`controller.exo.CanExoskeleton` decodes them
+carries gait events from the feet. :class:`controller.hardware.exo.CanExoskeleton` decodes them
 here each tick and turns the configured source into heel strikes for the loop; the
 simulated exoskeleton (:mod:`controller.sim.device`) encodes the same frames, so the
 controller cannot tell it from a lab's sensors. This module imports nothing of the
@@ -36,8 +36,8 @@ from typing import Final, Literal, Protocol
 
 import can
 
-from controller.config import HeelStrikesConfig
-from controller.tables import HeelStrikeSource
+from controller.core.config import HeelStrikesConfig
+from controller.core.tables import HeelStrikeSource
 
 Side = Literal["left", "right"]
 SIDES: Final[tuple[Side, Side]] = ("left", "right")

@@ -1,6 +1,6 @@
 """How the two hip motors are wired and ranged, from ``[motors]`` in config.
 
-Shared by :class:`controller.exo.CanExoskeleton` (the 100 Hz path) and
+Shared by :class:`controller.hardware.exo.CanExoskeleton` (the 100 Hz path) and
 :mod:`controller.hardware.bringup` (which must stay light: ``hipexo hw check`` imports
 neither the estimator nor torch).
 """
@@ -13,7 +13,7 @@ from typing import Final
 
 import can
 
-from controller.config import MotorsConfig
+from controller.core.config import MotorsConfig
 from controller.hardware.ak80_9 import AK80Driver
 from controller.hardware.motor import Motor
 from controller.hardware.motor_models import MitLimits

@@ -3,10 +3,10 @@
 Where this sits in the data flow: in simulation (``device = "sim"``) this process *is*
 the hardware. It plays one trial of the gait simulator (:mod:`controller.sim.gait`) in
 real time, as the patient wearing two simulated AK80-9 motors
-(:class:`controller.hardware.sim_motor.SimulatedAK80`, which answer the real MIT-mode
+(:class:`controller.sim.sim_motor.SimulatedAK80`, which answer the real MIT-mode
 frames and enforce the 50 ms CAN watchdog) on a treadmill with a force plate. Motors
 and force plate sit on an in-process python-can ``virtual`` channel, which
-:class:`controller.hardware.socketcand.SocketcandServer` publishes on ``127.0.0.1``; the
+:class:`controller.sim.socketcand.SocketcandServer` publishes on ``127.0.0.1``; the
 controller process connects with python-can's ``socketcand`` interface and runs the same
 driver code it runs against the real motors::
 
@@ -44,7 +44,7 @@ a treadmill kept running). SIGUSR1 to ``hipexo sim-device`` power-cycles its mot
 (``power_cycle_turns``); it sends no truth frames (``send_truth``): a lab's bus carries
 none. So the hardware path is exercised
 exactly as on a lab's bus: bring-up (hw check, zeroing, the direction check against a
-relaxed leg, :class:`controller.hardware.sim_motor.PendulumLoad`) with the patient
+relaxed leg, :class:`controller.sim.sim_motor.PendulumLoad`) with the patient
 standing, then trials. Walking is generated in chunks that are joined at a left heel
 strike, so it never runs out (see :class:`_ContinuousDevice`).
 """
@@ -71,7 +71,8 @@ import can
 import numpy as np
 from numpy.typing import NDArray
 
-from controller.gait_events import FootswitchModel
+from controller.control.gait_events import FootswitchModel
+from controller.core.tables import HeelStrikeSource
 from controller.hardware.ak80_9 import DEFAULT_HOST_ID, SpecialCommand
 from controller.hardware.motor import MAX_MOTOR_ID
 from controller.hardware.motor_models import MitLimits
@@ -96,8 +97,7 @@ from controller.hardware.sensors import (
     encode_truth,
     parse_sensor_frame,
 )
-from controller.hardware.sim_motor import PendulumLoad, SimulatedAK80, SimulatedMotorBus
-from controller.hardware.socketcand import SocketcandServer
+from controller.runtime.workers import NotReady, WorkerProcess, end_process, parent_alive
 from controller.sim.gait import (
     DEFAULT_VARIABILITY,
     POPULATIONS,
@@ -109,8 +109,8 @@ from controller.sim.gait import (
     make_subject,
     simulate,
 )
-from controller.tables import HeelStrikeSource
-from controller.workers import NotReady, WorkerProcess, end_process, parent_alive
+from controller.sim.sim_motor import PendulumLoad, SimulatedAK80, SimulatedMotorBus
+from controller.sim.socketcand import SocketcandServer
 
 logger = logging.getLogger(__name__)
 
@@ -144,7 +144,7 @@ __all__ = [
 SIDES: Final[tuple[Side, Side]] = ("left", "right")
 
 #: The heel switch (FSR under the heel) is the evaluation's, one model for both
-#: (:class:`controller.gait_events.FootswitchModel`, with its sources): a late bias, a
+#: (:class:`controller.control.gait_events.FootswitchModel`, with its sources): a late bias, a
 #: per-donning bias and white jitter against the force plate's initial contact.
 FOOTSWITCH: Final = FootswitchModel()
 #: The heel leaves the ground (heel rise) at 31 % of the cycle when toe-off is at 62 %,

@@ -48,8 +48,8 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.signal import lfilter
 
+from controller.core.tasks import TASK_NAMES
 from controller.sim import normative
-from controller.tasks import TASK_NAMES
 
 Population = Literal["able-bodied", "hemiplegic"]
 POPULATIONS: tuple[str, ...] = ("able-bodied", "hemiplegic")

@@ -23,11 +23,11 @@ from dataclasses import dataclass
 from multiprocessing.context import BaseContext
 from typing import Any
 
-from controller.config import CanConfig, Config
-from controller.devices import Connection, DeviceStatus, DeviceUnavailable
-from controller.messages import TrialPlan
+from controller.core.config import CanConfig, Config
+from controller.core.messages import TrialPlan
+from controller.runtime.devices import Connection, DeviceStatus, DeviceUnavailable
+from controller.runtime.workers import NotReady, WorkerProcess, watch_parent
 from controller.sim.device import DeviceSpec, serve_forever
-from controller.workers import NotReady, WorkerProcess, watch_parent
 
 log = logging.getLogger(__name__)
 
@@ -54,7 +54,7 @@ def _warm_main(
     equal priority) past the motors' 50 ms watchdog."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the runtime decides when we stop
     if rt is not None:
-        from controller.realtime import apply_scheduling
+        from controller.runtime.realtime import apply_scheduling
 
         apply_scheduling(rt[0], max(1, rt[1] - 1), cpu=None)
     watch_parent(parent_pid, shutdown, 0.1)  # ends the device with the runtime's process

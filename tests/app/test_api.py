@@ -12,7 +12,7 @@ from fastapi.testclient import TestClient
 
 from app.server import create_app
 from app.settings import Settings, load_or_create_token
-from controller.config import load_config
+from controller.core.config import load_config
 from tests.app.conftest import TOKEN
 
 
@@ -150,7 +150,7 @@ def test_trial_bodies_carry_the_per_task_limits_in_the_schema() -> None:
     from pydantic import TypeAdapter
 
     from app.api.schemas import trial_create_type
-    from controller.config import ClinicConfig
+    from controller.core.config import ClinicConfig
 
     limits = ClinicConfig(ra_speed_mps=(0.5, 0.9), incline_limit_deg=8.0)
     schema = TypeAdapter(trial_create_type(limits)).json_schema()

@@ -9,7 +9,7 @@ import pytest
 
 from app.bench import LOOP_FIELDS, CpuHogs, bench_loop_loaded, run_bench, spread
 from app.cli import main
-from controller.config import load_config
+from controller.core.config import load_config
 
 
 def test_spread_reports_percentiles_in_order() -> None:

@@ -81,7 +81,7 @@ def test_simulate_refuses_bad_values_without_a_traceback(
 def test_recover_turns_a_truncated_recording_into_a_valid_one(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from controller.recording import Recorder, read_recording, trial_metadata
+    from controller.recording.recorder import Recorder, read_recording, trial_metadata
 
     path = tmp_path / "t.mcap"
     meta = trial_metadata(subject_code="S", session_id=1, trial_id=1, config="{}")

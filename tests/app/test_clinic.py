@@ -23,11 +23,11 @@ from app.db import crud
 from app.db.engine import make_engine, make_session_factory
 from app.db.migrate import upgrade
 from app.settings import prepare_data_dir, secure_sqlite_file
-from controller.messages import TrialState
-from controller.recording import Recorder, part_path, trial_metadata
-from controller.spec import TrialSpec
-from controller.tables import HeelStrikeSource
-from controller.tasks import Task
+from controller.core.messages import TrialState
+from controller.core.spec import TrialSpec
+from controller.core.tables import HeelStrikeSource
+from controller.core.tasks import Task
+from controller.recording.recorder import Recorder, part_path, trial_metadata
 
 
 @dataclass
@@ -208,7 +208,7 @@ def test_export_is_refused_while_its_trial_records(
 
 
 def test_every_plot_path_of_the_layout_names_a_recorded_topic() -> None:
-    from controller.recording import TOPICS
+    from controller.recording.recorder import TOPICS
 
     for panel in foxglove_layout()["configById"].values():
         for p in panel.get("paths", []):

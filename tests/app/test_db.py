@@ -28,10 +28,10 @@ from app.db import crud
 from app.db.engine import make_engine, make_session_factory
 from app.db.migrate import current, head, upgrade
 from app.db.models import Base, Snapshot, Trial
-from controller.config import ClinicConfig
-from controller.spec import TrialSpec, TrialSpecError
-from controller.tables import HeelStrikeSource
-from controller.tasks import Task
+from controller.core.config import ClinicConfig
+from controller.core.spec import TrialSpec, TrialSpecError
+from controller.core.tables import HeelStrikeSource
+from controller.core.tasks import Task
 from tests.app.conftest import drop_database
 
 POSTGRES_URL = os.environ.get("HIPEXO_TEST_POSTGRES_URL")
@@ -322,8 +322,8 @@ def _snap(n: int) -> bytes:
     """A real, valid adaptation snapshot, different for each n."""
     import numpy as np
 
-    from controller.adaptation import SideAdapter
-    from controller.config import AdaptationConfig
+    from controller.adaptation.adapter import SideAdapter
+    from controller.core.config import AdaptationConfig
 
     rng = np.random.default_rng(n)
     return SideAdapter(AdaptationConfig(), rng.normal(size=(2, 8)), rng.normal(size=2)).snapshot()
@@ -481,8 +481,8 @@ def test_data_survives_a_server_restart(db_url: str) -> None:
 
 def test_trial_states_and_tasks_are_the_code_bases_one_enum_and_table() -> None:
     from app.db.models import FINAL_TRIAL_STATES, TASKS, TRIAL_STATES
-    from controller.messages import TrialState
-    from controller.tasks import TASK_NAMES
+    from controller.core.messages import TrialState
+    from controller.core.tasks import TASK_NAMES
 
     assert tuple(s.value for s in TrialState) == TRIAL_STATES
     assert tuple(s.value for s in TrialState if s.final) == FINAL_TRIAL_STATES

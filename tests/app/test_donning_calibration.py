@@ -21,14 +21,14 @@ from app.db import crud
 from app.db.engine import make_engine, make_session_factory
 from app.db.migrate import upgrade
 from app.settings import prepare_data_dir, secure_sqlite_file
-from controller.config import Config, load_config
-from controller.gait_events import FootswitchModel, fit_heel_strike_offset, task_key
-from controller.messages import TrialState
-from controller.recording import Recorder, trial_metadata
+from controller.control.gait_events import FootswitchModel, fit_heel_strike_offset, task_key
+from controller.core.config import Config, load_config
+from controller.core.messages import TrialState
+from controller.core.spec import TrialSpec
+from controller.core.tables import HeelStrikeSource
+from controller.core.tasks import Task
+from controller.recording.recorder import Recorder, trial_metadata
 from controller.sim import gait
-from controller.spec import TrialSpec
-from controller.tables import HeelStrikeSource
-from controller.tasks import Task
 
 
 @dataclass

@@ -22,15 +22,15 @@ import pytest
 
 from app.cli import main
 from app.executors import LOOPBACK_ENV, LocalExecutor, RayExecutor, make_executor
-from controller.config import Config, load_config
-from controller.evaluation import (
+from controller.core.config import Config, load_config
+from controller.research.evaluation import (
     ExecutorError,
     MethodTask,
     Study,
     SubjectOutcome,
     run_protocol,
 )
-from controller.protocol import Protocol, load_protocol
+from controller.research.protocol import Protocol, load_protocol
 
 # Without importing ray here: it reads LOOPBACK_ENV when first imported (by the executor).
 pytestmark = pytest.mark.skipif(

@@ -35,11 +35,11 @@ from app.db import crud
 from app.db.models import Recording, Snapshot
 from app.server import create_app
 from app.settings import Settings
-from controller.adaptation import SNAPSHOT_VERSION, SideAdapter, SnapshotError
-from controller.config import AdaptationConfig, load_config
-from controller.spec import TrialSpec
-from controller.tables import HeelStrikeSource
-from controller.tasks import Task
+from controller.adaptation.adapter import SNAPSHOT_VERSION, SideAdapter, SnapshotError
+from controller.core.config import AdaptationConfig, load_config
+from controller.core.spec import TrialSpec
+from controller.core.tables import HeelStrikeSource
+from controller.core.tasks import Task
 from tests.app.conftest import TOKEN
 
 AUTH = {"Authorization": f"Bearer {TOKEN}"}

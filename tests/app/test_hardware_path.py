@@ -24,7 +24,7 @@ import can
 import numpy as np
 import pytest
 
-from controller.recording import read_metadata, read_recording
+from controller.recording.recorder import read_metadata, read_recording
 from tests.app.conftest import TOKEN, Server, free_port
 
 pytestmark = pytest.mark.slow

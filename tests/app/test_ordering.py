@@ -21,9 +21,9 @@ from app.db import crud
 from app.db.engine import make_engine, make_session_factory
 from app.db.migrate import upgrade
 from app.supervisor import CountingDeque, Supervisor
-from controller.adaptation import SideAdapter
-from controller.config import AdaptationConfig
-from controller.faults import FaultKind, RuntimeFault
+from controller.adaptation.adapter import SideAdapter
+from controller.core.config import AdaptationConfig
+from controller.core.faults import FaultKind, RuntimeFault
 
 
 def _blob(seed: int) -> bytes:

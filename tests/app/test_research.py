@@ -9,7 +9,7 @@ import matplotlib.image as mpimg
 import pytest
 
 from app.cli import main
-from controller.config import REPO_ROOT
+from controller.core.config import REPO_ROOT
 
 PAPER = REPO_ROOT / "configs" / "protocols" / "paper.toml"
 

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from controller.recording import read_recording
+from controller.recording.recorder import read_recording
 from tests.app.conftest import Server
 
 pytestmark = pytest.mark.slow

@@ -23,7 +23,7 @@ from typing import Any
 import httpx
 import pytest
 
-from controller.recording import read_recording
+from controller.recording.recorder import read_recording
 from tests.app.conftest import TOKEN, Server
 from tests.app.test_faults import _wait
 

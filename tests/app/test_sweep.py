@@ -12,7 +12,7 @@ import pytest
 from app.cli import main
 from app.research import ResearchError
 from app.sweep import cell_config, parse_grid
-from controller.config import REPO_ROOT, load_config
+from controller.core.config import REPO_ROOT, load_config
 
 TINY = Path(__file__).parent / "data" / "tiny.toml"
 

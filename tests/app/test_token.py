@@ -16,7 +16,7 @@ import pytest
 
 from app.server import device_description
 from app.settings import Settings, TokenError, load_or_create_token
-from controller.config import REPO_ROOT, load_config
+from controller.core.config import REPO_ROOT, load_config
 
 
 def _serve(data_dir: Path, env_token: str | None) -> subprocess.CompletedProcess[str]:

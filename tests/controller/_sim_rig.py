@@ -14,7 +14,7 @@ from typing import Any
 
 import can
 
-from controller.hardware.sim_motor import PendulumLoad, SimulatedAK80, SimulatedMotorBus
+from controller.sim.sim_motor import PendulumLoad, SimulatedAK80, SimulatedMotorBus
 
 _channels = itertools.count()
 

@@ -38,7 +38,7 @@ from typing import Any
 
 import pytest
 
-from controller.recording import read_recording
+from controller.recording.recorder import read_recording
 from tests.app.conftest import TOKEN, Server, wait_until
 
 CHROMIUM = Path("/usr/bin/chromium")

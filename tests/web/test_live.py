@@ -13,15 +13,15 @@ import pytest
 
 from app.clinic import RuntimeUnavailable
 from app.db import crud
-from controller.config import ClinicConfig
-from controller.messages import (
+from controller.core.config import ClinicConfig
+from controller.core.messages import (
     TELEMETRY_DTYPE,
     BinInfo,
     LoopHealth,
     TelemetryBatch,
     UpdateReport,
 )
-from controller.spec import TrialSpec, TrialSpecError
+from controller.core.spec import TrialSpec, TrialSpecError
 from web.dashboard import live
 from web.dashboard.actions import (
     Actions,

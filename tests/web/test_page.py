@@ -16,8 +16,8 @@ import pytest
 from app.clinic.visits import TrialRow, VisitRow
 from app.db import crud
 from app.settings import Settings
-from controller.config import load_config
-from controller.messages import TELEMETRY_DTYPE, LoopHealth, TelemetryBatch, TrialState
+from controller.core.config import load_config
+from controller.core.messages import TELEMETRY_DTYPE, LoopHealth, TelemetryBatch, TrialState
 from tests.app.conftest import TOKEN, free_port
 from web.dashboard.page import Dashboard, PageState, torque_axis
 

@@ -17,10 +17,10 @@ from typing import Any, Protocol, TypeVar
 from app.clinic import RuntimeUnavailable
 from app.clinic.visits import ExportFile, Progress, Review, VisitRow
 from app.db import crud
-from controller.config import ClinicConfig
-from controller.messages import BinInfo
-from controller.spec import TrialSpec, TrialSpecError
-from controller.tasks import TASK_TABLE, parse_task
+from controller.core.config import ClinicConfig
+from controller.core.messages import BinInfo
+from controller.core.spec import TrialSpec, TrialSpecError
+from controller.core.tasks import TASK_TABLE, parse_task
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")

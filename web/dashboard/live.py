@@ -1,7 +1,7 @@
 """Live data of the dashboard: telemetry in, plot arrays out. Pure: no viser, no threads.
 
 :class:`LiveBuffers` keeps the last seconds of a trial's telemetry
-(:class:`controller.messages.TelemetryBatch`, rows of ``TELEMETRY_DTYPE``); the functions
+(:class:`controller.core.messages.TelemetryBatch`, rows of ``TELEMETRY_DTYPE``); the functions
 below turn it into the arrays each chart draws. Legs are separate series wherever a chart
 compares them. uPlot (the page's chart library) stops drawing a chart that receives NaN,
 so every array returned here is finite; where a quantity is unknown (no truth on a real
@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from controller.messages import (
+from controller.core.messages import (
     SIDES,
     TELEMETRY_DTYPE,
     BinInfo,

@@ -43,10 +43,10 @@ from numpy.typing import NDArray
 
 from app.clinic.visits import BringUp, Progress, Review, TrialRow, VisitRow
 from app.settings import Settings
-from controller.messages import SIDES, TelemetryBatch, TrialState
-from controller.spec import TrialSpec, TrialSpecError
-from controller.tasks import TASK_NAMES, TASK_TABLE, parse_task
-from controller.torque import TorqueProfiles
+from controller.control.torque import TorqueProfiles
+from controller.core.messages import SIDES, TelemetryBatch, TrialState
+from controller.core.spec import TrialSpec, TrialSpecError
+from controller.core.tasks import TASK_NAMES, TASK_TABLE, parse_task
 from web.dashboard import gate, live
 from web.dashboard.actions import (
     Actions,

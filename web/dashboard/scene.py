@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from controller.messages import SIDES, BinInfo
+from controller.core.messages import SIDES, BinInfo
 from web.dashboard.live import rmse_colour
 
 FloatArray = NDArray[np.float64]

@@ -25,9 +25,9 @@ from app.api.schemas import (
 from app.clinic.outcomes import OutcomeStore
 from app.db import crud
 from app.db.models import Trial
-from controller.config import ClinicConfig
-from controller.messages import TrialState
-from controller.tasks import Task
+from controller.core.config import ClinicConfig
+from controller.core.messages import TrialState
+from controller.core.tasks import Task
 
 
 def label_phase_rmse(t: Trial) -> float | None:

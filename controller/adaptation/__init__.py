@@ -1,0 +1,3 @@
+"""What learns: the side adapter, the gait manifold, the replay strategies, the adaptation
+schedule.
+"""

@@ -1,0 +1,1 @@
+"""What every process shares: messages, the trial's contract, the tables, the configuration."""

@@ -1,0 +1,1 @@
+"""Trial recordings (MCAP): writer, recovery, reading back."""

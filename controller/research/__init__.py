@@ -1,0 +1,1 @@
+"""Offline only (free to import torch): evaluation, protocols, training."""
