@@ -13,7 +13,7 @@ import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeAlias
 
 from controller.adaptation.replay import METHODS
 from controller.core.config import ConfigError
@@ -24,6 +24,9 @@ from controller.core.tables import (
     HeelStrikeSource,
 )
 from controller.core.tasks import TASK_NAMES
+
+#: What ``add_subparsers`` returns: each ``_add_<command>`` adds its command to it.
+_Subcommands: TypeAlias = "argparse._SubParsersAction[argparse.ArgumentParser]"
 
 
 class UsageError(Exception):
@@ -533,13 +536,7 @@ def _executor_flags(p: argparse.ArgumentParser) -> None:
     )
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="hipexo",
-        description="Online personalization of a bilateral hip exoskeleton.",
-    )
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-
+def _add_simulate(sub: _Subcommands) -> None:
     p = sub.add_parser("simulate", help="write a simulated 100 Hz gait recording as CSV")
     p.add_argument("--population", choices=("able-bodied", "hemiplegic"), required=True)
     p.add_argument("--task", choices=TASK_NAMES, required=True)
@@ -556,6 +553,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, metavar="FILE.csv")
     p.set_defaults(handler=_cmd_simulate)
 
+
+def _add_train_baseline(sub: _Subcommands) -> None:
     p = sub.add_parser(
         "train-baseline", help="train the able-bodied TCN models and the gait-manifold PCA"
     )
@@ -566,6 +565,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(handler=_cmd_train_baseline)
 
+
+def _add_evaluate(sub: _Subcommands) -> None:
     p = sub.add_parser(
         "evaluate", help="run the paper's protocol (or adapt over a recording) and report"
     )
@@ -593,6 +594,8 @@ def build_parser() -> argparse.ArgumentParser:
     _executor_flags(p)
     p.set_defaults(handler=_cmd_evaluate)
 
+
+def _add_sweep(sub: _Subcommands) -> None:
     p = sub.add_parser(
         "sweep",
         help="the paper's parameter study (update frequency, K, learning rate), or a grid",
@@ -629,6 +632,8 @@ def build_parser() -> argparse.ArgumentParser:
     _executor_flags(p)
     p.set_defaults(handler=_cmd_sweep)
 
+
+def _add_trial(sub: _Subcommands) -> None:
     p = sub.add_parser(
         "trial", help="run one trial in real time (simulated exoskeleton, or the CAN device)"
     )
@@ -668,6 +673,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", default=None, metavar="FILE.toml")
     p.set_defaults(handler=_cmd_trial)
 
+
+def _add_bench(sub: _Subcommands) -> None:
     p = sub.add_parser("bench", help="measure inference, updates, the loop and evaluation speed")
     p.add_argument("--out", default="out/bench", metavar="DIR")
     p.add_argument(
@@ -696,6 +703,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", default=None, metavar="FILE.toml")
     p.set_defaults(handler=_cmd_bench)
 
+
+def _add_serve(sub: _Subcommands) -> None:
     p = sub.add_parser("serve", help="the clinic server (API; simulated exoskeleton)")
     p.add_argument("--config", default=None, metavar="FILE")
     p.add_argument(
@@ -714,6 +723,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(handler=_cmd_serve)
 
+
+def _add_backup(sub: _Subcommands) -> None:
     p = sub.add_parser(
         "backup", help="archive the database (online, while serve runs) and the recordings"
     )
@@ -722,12 +733,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", default=None, metavar="FILE", help="as for serve")
     p.set_defaults(handler=_cmd_backup)
 
+
+def _add_restore(sub: _Subcommands) -> None:
     p = sub.add_parser("restore", help="restore a backup archive into an empty data dir")
     p.add_argument("file", metavar="FILE.tar")
     p.add_argument("--data-dir", default=None, metavar="DIR", help="empty or new; as for serve")
     p.add_argument("--config", default=None, metavar="FILE", help="as for serve")
     p.set_defaults(handler=_cmd_restore)
 
+
+def _add_soak(sub: _Subcommands) -> None:
     p = sub.add_parser("soak", help="back-to-back simulated trials: deadlines, memory, loss")
     p.add_argument("--minutes", type=_positive_float, required=True, metavar="M")
     p.add_argument("--trial-s", type=_positive_float, default=30.0, metavar="S")
@@ -736,6 +751,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(handler=_cmd_soak)
 
+
+def _add_recover(sub: _Subcommands) -> None:
     p = sub.add_parser("recover", help="turn a truncated MCAP recording into a valid one")
     p.add_argument("file", metavar="FILE.mcap")
     p.add_argument(
@@ -746,6 +763,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(handler=_cmd_recover)
 
+
+def _add_sim_device(sub: _Subcommands) -> None:
     p = sub.add_parser(
         "sim-device",
         help="serve the simulated exoskeleton on socketcand 127.0.0.1:PORT until stopped",
@@ -781,16 +800,42 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(handler=_cmd_sim_device)
 
+
+def _add_hw(sub: _Subcommands) -> None:
     p = sub.add_parser("hw", help="bring-up of the exoskeleton hardware")
     hw = p.add_subparsers(dest="hw_command", required=True, metavar="ACTION")
     q = hw.add_parser("check", help="open the configured CAN bus and check that each motor answers")
     q.add_argument("--config", default=None, metavar="FILE")
     q.set_defaults(handler=_cmd_hw_check)
 
+
+def _add_db(sub: _Subcommands) -> None:
     p = sub.add_parser("db", help="database maintenance")
     p.add_argument("action", choices=("upgrade",))
     p.add_argument("--data-dir", default=None, metavar="DIR")
     p.set_defaults(handler=_cmd_db)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="hipexo",
+        description="Online personalization of a bilateral hip exoskeleton.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    _add_simulate(sub)
+    _add_train_baseline(sub)
+    _add_evaluate(sub)
+    _add_sweep(sub)
+    _add_trial(sub)
+    _add_bench(sub)
+    _add_serve(sub)
+    _add_backup(sub)
+    _add_restore(sub)
+    _add_soak(sub)
+    _add_recover(sub)
+    _add_sim_device(sub)
+    _add_hw(sub)
+    _add_db(sub)
     return parser
 
 
