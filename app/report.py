@@ -370,7 +370,24 @@ def _fmt(x: Any, nd: int = 2) -> str:
 def markdown(results: dict[str, Any], command: str) -> str:
     m = results["methods"]
     names = list(m)
-    lines = [
+    lines = _md_header(results, command)
+    lines += _md_testing_phase(m, names)
+    lines += _md_fairness(m, names)
+    lines += _md_improvements(results)
+    lines += _md_comparisons(results)
+    lines += _md_retention_pairs(results)
+    lines += _md_heel_strikes(results)
+    lines += _md_pairs(m, names, results.get("statistics"))
+    lines += _md_personalization(m, names)
+    lines += _md_latency(m, names)
+    lines += _md_manifold(results["silhouette"])
+    lines += _md_replay_distribution(results.get("replay_distribution") or {})
+    lines += ["", "## Figures", ""] + [f"![{p}]({p})" for p in results.get("figures", [])]
+    return "\n".join(lines) + "\n"
+
+
+def _md_header(results: dict[str, Any], command: str) -> list[str]:
+    return [
         f"# hipexo evaluate — protocol `{results['protocol']}`",
         "",
         f"`{command}`",
@@ -379,6 +396,11 @@ def markdown(results: dict[str, Any], command: str) -> str:
         f"seed {results['seed']}; "
         f"{results['simulated_s'] / 3600:.2f} h of walking simulated in {results['wall_s']:.1f} s "
         f"({results['realtime_factor']:.0f}x real time).",
+    ]
+
+
+def _md_testing_phase(m: dict[str, Any], names: list[str]) -> list[str]:
+    return [
         "",
         "## Testing phase (after forgetting), ours beside the paper",
         "",
@@ -400,6 +422,11 @@ def markdown(results: dict[str, Any], command: str) -> str:
         "Adaptive test (the paper's): testing trials keep adapting while they are scored, "
         "so it measures re-adaptation as much as retention. Retention test: every testing "
         "trial is scored with the head the forgetting trial left, frozen.",
+    ]
+
+
+def _md_fairness(m: dict[str, Any], names: list[str]) -> list[str]:
+    lines = [
         "",
         "## Fairness: what each update costs",
         "",
@@ -411,6 +438,12 @@ def markdown(results: dict[str, Any], command: str) -> str:
             f"| {n} | {m[n]['updates']} | {m[n].get('skipped_updates', 0)} "
             f"| {_fmt(m[n].get('steps_per_update'), 1)} |"
         )
+    return lines
+
+
+def _md_improvements(results: dict[str, Any]) -> list[str]:
+    """Manifold replay against no replay in one sentence per test, where both ran."""
+    lines: list[str] = []
     imp = results.get("improvement_pct")
     if imp:
         lines += [
@@ -426,6 +459,12 @@ def markdown(results: dict[str, Any], command: str) -> str:
             f"**Retention test, manifold replay vs no replay:** torque RMSE "
             f"{-rimp['torque_rmse']:+.1f} %, phase RMSE {-rimp['phase_rmse']:+.1f} %.",
         ]
+    return lines
+
+
+def _md_comparisons(results: dict[str, Any]) -> list[str]:
+    lines: list[str] = []
+    ret = results.get("retention") or {}
     for title, comp in (
         ("adaptive test", results.get("comparisons") or {}),
         ("retention test", ret.get("comparisons") or {}),
@@ -447,43 +486,57 @@ def markdown(results: dict[str, Any], command: str) -> str:
                 f"| {-t:+.1f} % | {-p:+.1f} % | {c.get('subjects_worse', '–')} "
                 f"| {_fmt(c.get('p_paired'), 4)} |"
             )
-    rst = ret.get("statistics")
-    if rst:
-        lines += [
-            "",
-            "## Retention test per pair (manifold replay vs no replay)",
-            "",
-            "| pair | improvement | subjects worse | p (Bonferroni) |",
-            "| --- | --- | --- | --- |",
-        ]
-        for pair, ps in rst["pairs"].items():
-            lines.append(
-                f"| {pair} | {-ps['improvement_pct']:+.0f} % | {ps['subjects_worse']} "
-                f"| {_fmt(ps['p_bonferroni'], 4)} |"
-            )
-        lines += ["", "Two-way ANOVA (retention test, torque RMSE):", ""]
-        lines += [
-            f"- {eff}: F({v['df']}, {v['df_error']}) = {_fmt(v['F'])}, p = {_fmt(v['p'], 4)}"
-            for eff, v in rst["anova_torque_rmse"].items()
-        ]
-    ht = results.get("heel_strike_timing")
-    if ht:
-        lines += [
-            "",
-            f"## Heel strikes: `{results.get('heel_strikes')}`"
-            + (" (fused with the other hip)" if results.get("contralateral_fusion") else "")
-            + " against the force plate",
-            "",
-            "Timing error of the labels the adaptation used (detected − true; negative = "
-            "early), testing and personalization trials of every subject, both sides:",
-            "",
-            f"bias {_fmt(ht['mean_ms'], 1)} ms, SD {_fmt(ht['sd_ms'], 1)} ms "
-            f"({_fmt(ht['mean_pct'], 2)} ± {_fmt(ht['sd_pct'], 2)} % of the stride), "
-            f"{ht['matched']} matched, {ht['missed']} missed, "
-            f"{ht['false_positives']} false positives.",
-        ]
-    st: dict[str, Any] | None = results.get("statistics")
+    return lines
+
+
+def _md_retention_pairs(results: dict[str, Any]) -> list[str]:
+    rst = (results.get("retention") or {}).get("statistics")
+    if not rst:
+        return []
+    lines = [
+        "",
+        "## Retention test per pair (manifold replay vs no replay)",
+        "",
+        "| pair | improvement | subjects worse | p (Bonferroni) |",
+        "| --- | --- | --- | --- |",
+    ]
+    for pair, ps in rst["pairs"].items():
+        lines.append(
+            f"| {pair} | {-ps['improvement_pct']:+.0f} % | {ps['subjects_worse']} "
+            f"| {_fmt(ps['p_bonferroni'], 4)} |"
+        )
+    lines += ["", "Two-way ANOVA (retention test, torque RMSE):", ""]
     lines += [
+        f"- {eff}: F({v['df']}, {v['df_error']}) = {_fmt(v['F'])}, p = {_fmt(v['p'], 4)}"
+        for eff, v in rst["anova_torque_rmse"].items()
+    ]
+    return lines
+
+
+def _md_heel_strikes(results: dict[str, Any]) -> list[str]:
+    ht = results.get("heel_strike_timing")
+    if not ht:
+        return []
+    return [
+        "",
+        f"## Heel strikes: `{results.get('heel_strikes')}`"
+        + (" (fused with the other hip)" if results.get("contralateral_fusion") else "")
+        + " against the force plate",
+        "",
+        "Timing error of the labels the adaptation used (detected − true; negative = "
+        "early), testing and personalization trials of every subject, both sides:",
+        "",
+        f"bias {_fmt(ht['mean_ms'], 1)} ms, SD {_fmt(ht['sd_ms'], 1)} ms "
+        f"({_fmt(ht['mean_pct'], 2)} ± {_fmt(ht['sd_pct'], 2)} % of the stride), "
+        f"{ht['matched']} matched, {ht['missed']} missed, "
+        f"{ht['false_positives']} false positives.",
+    ]
+
+
+def _md_pairs(m: dict[str, Any], names: list[str], st: dict[str, Any] | None) -> list[str]:
+    """The per forgetting-testing pair table, with the paper's figures and the ANOVA
+    when ``st`` (the adaptive test's statistics) is there."""
+    lines = [
         "",
         "## Per forgetting–testing pair",
         "",
@@ -521,7 +574,11 @@ def markdown(results: dict[str, Any], command: str) -> str:
             lines.append(
                 f"| {eff} | {v['df']}, {v['df_error']} | {_fmt(v['F'])} | {_fmt(v['p'], 4)} |"
             )
-    lines += [
+    return lines
+
+
+def _md_personalization(m: dict[str, Any], names: list[str]) -> list[str]:
+    lines = [
         "",
         "## Personalization (phase RMSE %, mean over subjects, limbs and both cases)",
         "",
@@ -539,7 +596,11 @@ def markdown(results: dict[str, Any], command: str) -> str:
     lines.append(
         "Paper: both methods start near 15 % on the first task and stay under 10 % after it."
     )
-    lines += [
+    return lines
+
+
+def _md_latency(m: dict[str, Any], names: list[str]) -> list[str]:
+    lines = [
         "",
         "## Update latency (ms per update, this machine)",
         "",
@@ -554,8 +615,11 @@ def markdown(results: dict[str, Any], command: str) -> str:
         )
     lines.append("")
     lines.append(f"Paper: {PAPER['update_latency_s']} s.")
-    sil = results["silhouette"]
-    lines += [
+    return lines
+
+
+def _md_manifold(sil: dict[str, Any]) -> list[str]:
+    return [
         "",
         "## Gait manifold",
         "",
@@ -565,21 +629,23 @@ def markdown(results: dict[str, Any], command: str) -> str:
         + ", ".join(f"{k}: {v:.2f}" for k, v in sil["per_subject"].items())
         + ".",
     ]
-    dist = results.get("replay_distribution") or {}
-    if dist:
-        lines += [
-            "",
-            "## Replay distribution during forgetting (manifold replay; labels used only here)",
-            "",
-        ]
-        for forget, counts in dist.items():
-            total = sum(counts.values()) or 1
-            lines.append(
-                f"- forgetting on **{forget}**: "
-                + ", ".join(
-                    f"{t} {100 * c / total:.0f} %"
-                    for t, c in sorted(counts.items(), key=lambda kv: -kv[1])
-                )
+
+
+def _md_replay_distribution(dist: dict[str, dict[str, int]]) -> list[str]:
+    if not dist:
+        return []
+    lines = [
+        "",
+        "## Replay distribution during forgetting (manifold replay; labels used only here)",
+        "",
+    ]
+    for forget, counts in dist.items():
+        total = sum(counts.values()) or 1
+        lines.append(
+            f"- forgetting on **{forget}**: "
+            + ", ".join(
+                f"{t} {100 * c / total:.0f} %"
+                for t, c in sorted(counts.items(), key=lambda kv: -kv[1])
             )
-    lines += ["", "## Figures", ""] + [f"![{p}]({p})" for p in results.get("figures", [])]
-    return "\n".join(lines) + "\n"
+        )
+    return lines
