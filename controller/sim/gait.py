@@ -507,7 +507,6 @@ def simulate(
     # Trial-level variability has its own stream, so switching it off leaves the rest
     # of the recording bit-identical.
     vrng = np.random.default_rng([subject.seed, POPULATIONS.index(subject.population), seed, 0xD0])
-    var = variability
     total_s = sum(s.duration_s for s in segments)
     n = round(total_s * rate_hz)
     pre = round(3.0 * rate_hz)  # walking already under way when the recording starts
@@ -518,91 +517,20 @@ def simulate(
     incline_all = np.concatenate(
         [np.full(pre, incline_n[0]), incline_n, np.full(post, incline_n[-1])]
     )
-
-    hemi = subject.population == "hemiplegic"
-    # Left (reference) heel strikes, in samples of the padded timeline.
-    # Start early and stop late enough that every sample, on both sides, lies between
-    # two heel strikes (the slowest stride is under 4 s).
-    t = -(1.0 + rng.uniform(0.0, 1.0)) * 4.0 * rate_hz
-    left_times: list[float] = []
-    strides: list[float] = []
-    while True:
-        i = int(np.clip(t, 0, m - 1))
-        base = (
-            hemiplegic_stride_s(speed_all[i])
-            if hemi
-            else able_bodied_stride_s(speed_all[i]) * subject.cadence_factor
-        )
-        stride = float(base) * (1.0 + subject.stride_cv * rng.standard_normal()) * rate_hz
-        left_times.append(t)
-        strides.append(stride)
-        if t > m + rate_hz:
-            break
-        t += stride
-    lt = np.asarray(left_times)
-    st = np.asarray(strides)
-    contra = subject.contra_hs_fraction + 0.01 * rng.standard_normal(len(lt))
-    if hemi and var.pacing_async_sd > 0:
-        phi = var.pacing_async_ar
-        e = vrng.standard_normal(len(lt)) * var.pacing_async_sd * np.sqrt(1.0 - phi**2)
-        e[0] = vrng.standard_normal() * var.pacing_async_sd
-        contra = contra + lfilter([1.0], [1.0, -phi], e)
-        # The impaired heel strike stays inside the unimpaired stride.
-        contra = np.clip(contra, 0.55, 0.95)
-    rt = lt + contra * st
-    hs_left = np.round(lt).astype(np.int64)
-    hs_right = np.round(rt).astype(np.int64)
-    hs_right = hs_right[np.concatenate([[True], np.diff(hs_right) > 0])]
+    hs_left, hs_right = _heel_strikes(subject, speed_all, rate_hz, variability, rng, vrng)
 
     hip = np.empty((n, 2))
     phase = np.empty((n, 2))
     strikes = np.zeros((n, 2), dtype=bool)
-    dt = 1.0 / rate_hz
-    a_noise = np.exp(-dt / 0.05)
     sl = slice(pre, pre + n)
-    # Posture drift: one Ornstein-Uhlenbeck process (pelvic tilt) for both hips.
-    drift = np.zeros(m)
-    if var.posture_drift_sd_deg > 0:
-        a_d = np.exp(-dt / var.posture_drift_tau_s)
-        w = vrng.standard_normal(m) * var.posture_drift_sd_deg * np.sqrt(1.0 - a_d**2)
-        w[0] = vrng.standard_normal() * var.posture_drift_sd_deg
-        drift = lfilter([1.0], [1.0, -a_d], w)
-    redon = vrng.standard_normal(2) * var.redon_sd_deg
+    drift = _posture_drift(variability, m, rate_hz, vrng)
+    redon = vrng.standard_normal(2) * variability.redon_sd_deg
     if donning_offset_deg is not None:
         redon = np.asarray(donning_offset_deg, dtype=np.float64)
     for side, (hs, params) in enumerate(zip((hs_left, hs_right), subject.sides, strict=True)):
-        ph = _side_phase(hs, m, 0)
-        psi = warp_phase(ph, params.stance_fraction) + subject.timing_shift
-        impaired = hemi and side == 1
-        v_side = speed_all
-        inc_side = incline_all
-        if impaired:
-            # Speed- and incline-dependent asymmetry (Variability): the impaired side
-            # follows only part of the change from the slow emulated speed / level.
-            v_side = HEMI_SLOW_MPS + subject.impaired_speed_gain * (speed_all - HEMI_SLOW_MPS)
-            inc_side = subject.impaired_incline_gain * incline_all
-        coef = normative.coefficients_at_speed(v_side) + np.asarray(params.shape_coef)
-        basis = normative.fourier_basis(np.mod(psi, 1.0), normative.N_HARMONICS)
-        curve = np.sum(basis * coef, axis=-1)
-        mean = coef[:, 0]
-        # Stride-to-stride jitter of excursion (3 %) and posture (0.7 deg), interpolated
-        # between heel strikes so the trajectory stays continuous.
-        amp_k = 1.0 + 0.03 * rng.standard_normal(len(hs))
-        off_k = 0.7 * rng.standard_normal(len(hs))
-        samples = np.arange(m)
-        amp = np.interp(samples, hs, amp_k) * params.amplitude
-        off = np.interp(samples, hs, off_k)
-        if impaired:
-            amp = amp * subject.impaired_rom_scale
-        angle = mean + amp * (curve - mean) + params.offset_deg + off
-        angle += incline_delta_deg(psi, inc_side) + drift + redon[side]
-        if impaired:
-            angle += impairment_delta_deg(psi, incline_all, subject)
-        # Soft-tissue and strap artefact (low-pass, 0.4 deg; thigh soft-tissue artefact
-        # reaches a few degrees, Stagni et al. 2005 Clin Biomech 20:320) and encoder
-        # noise (0.05 deg white).
-        artefact = lfilter([np.sqrt(1 - a_noise**2) * 0.4], [1.0, -a_noise], rng.standard_normal(m))
-        angle += artefact + 0.05 * rng.standard_normal(m) + params.fit_offset_deg
+        angle, ph = _side_angle(
+            subject, side, params, hs, speed_all, incline_all, drift, redon[side], rate_hz, rng
+        )
         hip[:, side] = angle[sl]
         phase[:, side] = ph[sl] * 100.0
         inside = hs[(hs >= pre) & (hs < pre + n)] - pre
@@ -626,6 +554,125 @@ def simulate(
             ),
         },
     )
+
+
+def _left_strides(
+    subject: Subject, speed_all: FloatArray, rate_hz: float, rng: np.random.Generator
+) -> tuple[FloatArray, FloatArray]:
+    """Left (reference) heel strike times and the stride from each, in samples of the
+    padded timeline ``speed_all`` spans."""
+    m = len(speed_all)
+    hemi = subject.population == "hemiplegic"
+    # Start early and stop late enough that every sample, on both sides, lies between
+    # two heel strikes (the slowest stride is under 4 s).
+    t = -(1.0 + rng.uniform(0.0, 1.0)) * 4.0 * rate_hz
+    left_times: list[float] = []
+    strides: list[float] = []
+    while True:
+        i = int(np.clip(t, 0, m - 1))
+        base = (
+            hemiplegic_stride_s(speed_all[i])
+            if hemi
+            else able_bodied_stride_s(speed_all[i]) * subject.cadence_factor
+        )
+        stride = float(base) * (1.0 + subject.stride_cv * rng.standard_normal()) * rate_hz
+        left_times.append(t)
+        strides.append(stride)
+        if t > m + rate_hz:
+            break
+        t += stride
+    return np.asarray(left_times), np.asarray(strides)
+
+
+def _heel_strikes(
+    subject: Subject,
+    speed_all: FloatArray,
+    rate_hz: float,
+    var: Variability,
+    rng: np.random.Generator,
+    vrng: np.random.Generator,
+) -> tuple[IntArray, IntArray]:
+    """Left and right heel strike indices in the padded timeline: the right one a
+    fraction of each left stride later (asynchronous pacing on the impaired side)."""
+    hemi = subject.population == "hemiplegic"
+    lt, st = _left_strides(subject, speed_all, rate_hz, rng)
+    contra = subject.contra_hs_fraction + 0.01 * rng.standard_normal(len(lt))
+    if hemi and var.pacing_async_sd > 0:
+        phi = var.pacing_async_ar
+        e = vrng.standard_normal(len(lt)) * var.pacing_async_sd * np.sqrt(1.0 - phi**2)
+        e[0] = vrng.standard_normal() * var.pacing_async_sd
+        contra = contra + lfilter([1.0], [1.0, -phi], e)
+        # The impaired heel strike stays inside the unimpaired stride.
+        contra = np.clip(contra, 0.55, 0.95)
+    rt = lt + contra * st
+    hs_left = np.round(lt).astype(np.int64)
+    hs_right = np.round(rt).astype(np.int64)
+    hs_right = hs_right[np.concatenate([[True], np.diff(hs_right) > 0])]
+    return hs_left, hs_right
+
+
+def _posture_drift(
+    var: Variability, m: int, rate_hz: float, vrng: np.random.Generator
+) -> FloatArray:
+    """Posture drift: one Ornstein-Uhlenbeck process (pelvic tilt) for both hips."""
+    drift = np.zeros(m)
+    if var.posture_drift_sd_deg > 0:
+        a_d = np.exp(-(1.0 / rate_hz) / var.posture_drift_tau_s)
+        w = vrng.standard_normal(m) * var.posture_drift_sd_deg * np.sqrt(1.0 - a_d**2)
+        w[0] = vrng.standard_normal() * var.posture_drift_sd_deg
+        drift = lfilter([1.0], [1.0, -a_d], w)
+    return drift
+
+
+def _side_angle(
+    subject: Subject,
+    side: int,
+    params: SideParams,
+    hs: IntArray,
+    speed_all: FloatArray,
+    incline_all: FloatArray,
+    drift: FloatArray,
+    redon: float,
+    rate_hz: float,
+    rng: np.random.Generator,
+) -> tuple[FloatArray, FloatArray]:
+    """One side's hip angle (deg) and linear phase ([0, 1)) over the padded timeline,
+    between its heel strikes ``hs``."""
+    m = len(speed_all)
+    a_noise = np.exp(-(1.0 / rate_hz) / 0.05)
+    ph = _side_phase(hs, m, 0)
+    psi = warp_phase(ph, params.stance_fraction) + subject.timing_shift
+    impaired = subject.population == "hemiplegic" and side == 1
+    v_side = speed_all
+    inc_side = incline_all
+    if impaired:
+        # Speed- and incline-dependent asymmetry (Variability): the impaired side
+        # follows only part of the change from the slow emulated speed / level.
+        v_side = HEMI_SLOW_MPS + subject.impaired_speed_gain * (speed_all - HEMI_SLOW_MPS)
+        inc_side = subject.impaired_incline_gain * incline_all
+    coef = normative.coefficients_at_speed(v_side) + np.asarray(params.shape_coef)
+    basis = normative.fourier_basis(np.mod(psi, 1.0), normative.N_HARMONICS)
+    curve = np.sum(basis * coef, axis=-1)
+    mean = coef[:, 0]
+    # Stride-to-stride jitter of excursion (3 %) and posture (0.7 deg), interpolated
+    # between heel strikes so the trajectory stays continuous.
+    amp_k = 1.0 + 0.03 * rng.standard_normal(len(hs))
+    off_k = 0.7 * rng.standard_normal(len(hs))
+    samples = np.arange(m)
+    amp = np.interp(samples, hs, amp_k) * params.amplitude
+    off = np.interp(samples, hs, off_k)
+    if impaired:
+        amp = amp * subject.impaired_rom_scale
+    angle = mean + amp * (curve - mean) + params.offset_deg + off
+    angle += incline_delta_deg(psi, inc_side) + drift + redon
+    if impaired:
+        angle += impairment_delta_deg(psi, incline_all, subject)
+    # Soft-tissue and strap artefact (low-pass, 0.4 deg; thigh soft-tissue artefact
+    # reaches a few degrees, Stagni et al. 2005 Clin Biomech 20:320) and encoder
+    # noise (0.05 deg white).
+    artefact = lfilter([np.sqrt(1 - a_noise**2) * 0.4], [1.0, -a_noise], rng.standard_normal(m))
+    angle += artefact + 0.05 * rng.standard_normal(m) + params.fit_offset_deg
+    return angle, ph
 
 
 #: Residual of zeroing with the patient standing (deg, sd per side): the posture the
