@@ -12,8 +12,8 @@ from __future__ import annotations
 import logging
 import math
 import os
-from collections.abc import AsyncIterator
-from contextlib import asynccontextmanager
+from collections.abc import AsyncIterator, Callable
+from contextlib import AbstractAsyncContextManager, asynccontextmanager
 from typing import Any
 from urllib.parse import quote
 
@@ -22,6 +22,7 @@ from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from fastapi.routing import APIRoute
+from sqlalchemy.engine import Engine
 from sqlalchemy.exc import OperationalError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
@@ -101,6 +102,25 @@ def create_app(settings: Settings) -> FastAPI:
         reference=torque_reference(settings),
         outcomes=outcomes,
     )
+    app = FastAPI(
+        title="hipexo",
+        version="0.1.0",
+        lifespan=_lifespan(supervisor, outcomes, engine),
+        description="Clinic API of hipexo: subjects, sessions, trials, recordings.",
+        responses={422: {"model": ValidationProblem, "description": "invalid request"}},
+    )
+    app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
+    app.add_middleware(ApiActor)
+    app.state.hipexo = AppState(settings, factory, supervisor, clinic)
+    _add_routes(app, settings)
+    _add_exception_handlers(app)
+    return app
+
+
+def _lifespan(
+    supervisor: Supervisor, outcomes: OutcomeStore, engine: Engine
+) -> Callable[[FastAPI], AbstractAsyncContextManager[None]]:
+    """What the app runs at its end: the runtime shut down, outcomes and database closed."""
 
     @asynccontextmanager
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
@@ -109,19 +129,17 @@ def create_app(settings: Settings) -> FastAPI:
         outcomes.close()
         engine.dispose()
 
-    app = FastAPI(
-        title="hipexo",
-        version="0.1.0",
-        lifespan=lifespan,
-        description="Clinic API of hipexo: subjects, sessions, trials, recordings.",
-        responses={422: {"model": ValidationProblem, "description": "invalid request"}},
-    )
-    app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
-    app.add_middleware(ApiActor)
-    app.state.hipexo = AppState(settings, factory, supervisor, clinic)
+    return lifespan
+
+
+def _add_routes(app: FastAPI, settings: Settings) -> None:
     trials_router = trials.make_router(settings.config.clinic)
     for router in (system.public, system.router, subjects.router, sessions.router, trials_router):
         app.include_router(router)
+
+
+def _add_exception_handlers(app: FastAPI) -> None:
+    """Every expected failure answers with its status and a sentence, never a 500."""
 
     @app.exception_handler(StarletteHTTPException)
     async def http_error(request: Request, exc: StarletteHTTPException) -> Response:
@@ -185,8 +203,6 @@ def create_app(settings: Settings) -> FastAPI:
         return JSONResponse(
             {"detail": "; ".join(problems), "errors": _jsonable(exc.errors())}, status_code=422
         )
-
-    return app
 
 
 def _allowed_methods(app: FastAPI, request: Request) -> str:
