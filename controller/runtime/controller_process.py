@@ -241,98 +241,176 @@ def run_plan(
 
     try:
         exo = make_exoskeleton(bus, cfg, plan, has_truth, continuity)
-        recorder = Recorder(
-            out,
-            trial_metadata(
-                subject_code=plan.subject_code,
-                session_id=plan.session_id,
-                trial_id=plan.trial_id,
-                config=json.dumps(
-                    {
-                        "trial": _plan_json(plan),
-                        "control": asdict(cfg.control),
-                        "adaptation": asdict(cfg.adaptation),
-                    }
-                ),
-                zero_offsets_deg=json.dumps(list(plan.zero_offsets_deg)),
-                assist=str(plan.spec.assist).lower(),
-                heel_strikes=plan.heel_strikes.value,
-                device=describe_bus(bus_cfg),
-            ),
-        )
-        recorder.start()
-        detectors: list[EventSource] | None = None
-        if plan.heel_strikes is HeelStrikeSource.KINEMATIC:
-            detectors = [KinematicHeelStrikeDetector(cfg.control.rate_hz) for _ in SIDES]
-        spec = LoopSpec(
-            plan.spec,
-            plan.duration_s,
-            task_label=f"{plan.spec.task} {plan.spec.speed_mps:.1f}",
-            zero_offsets_deg=plan.zero_offsets_deg,
-            trial_id=plan.trial_id,
-            label_offset_fraction=label_offset(cfg, plan),
-            label_contra_fusion=label_fusion(cfg, plan),
-        )
-
-        def first_tick(at: float) -> None:
-            events.put(TrialStarted(plan.trial_id, round((at - cmd.requested_at) * 1e3, 1)))
-
-        loop = ControlLoop(
+        recorder = _open_recorder(cfg, plan, out, bus_cfg)
+        loop = _build_loop(
             cfg,
-            spec,
+            cmd,
             exo,
             models,
             profiles,
-            adapt_jobs=jobs if plan.spec.adapt else None,
-            adapt_results=results if plan.spec.adapt else None,
-            recorder=recorder,
-            detectors=detectors,
-            estop=estop,
+            recorder,
+            jobs=jobs,
+            results=results,
             telemetry=telemetry,
+            estop=estop,
+            events=events,
             parent_pid=parent_pid,
-            on_first_tick=first_tick,
             tick_clock=tick_clock,
         )
-        if plan.initial_heads:
-            for est, (w, b) in zip(loop.estimators, plan.initial_heads, strict=True):
-                est.set_head(w, b)
-        enabled = False
-        done = threading.Event()
-        threading.Thread(
-            target=_relay_estop, args=(estop, exo, done), name="estop", daemon=True
-        ).start()
-        try:
-            if not estop.is_set():
-                timing["ready_to_enable_ms"] = round((time.monotonic() - t_begin) * 1e3, 1)
-                if keeper is not None:
-                    keeper.hold()
-                with frozen_heap():  # collected before the motors are enabled
-                    exo.enter()  # zero command first, then MIT mode (no kick)
-                    enabled = True
-                    timing["enabled_ms"] = round((time.monotonic() - t_begin) * 1e3, 1)
-                    summary = run_guarded(
-                        loop,
-                        stop,
-                        cfg.control.runaway_limit_s,
-                        estop_exo=exo.estop,
-                        after_stop=after_stop,
-                    )
-            else:
-                summary = loop.summary()
-                summary["fault"] = "e-stop"
-                summary["fault_kind"] = FaultKind.ESTOP.value
-                summary["never_enabled"] = True
-        finally:
-            done.set()
-            if enabled and exo.enabled:
-                exo.exit()
-            stats, sealed = _close_recording(recorder)
+        summary, stats, sealed = _run_loop(
+            cfg, loop, exo, recorder, stop, estop, keeper, timing, t_begin, after_stop
+        )
     finally:
         if keeper is None:
             bus.shutdown()
         else:
             give_back()
     assert exo is not None
+    return _complete_summary(summary, plan, exo, timing, stats, sealed)
+
+
+def _open_recorder(cfg: Config, plan: TrialPlan, out: Path, bus_cfg: CanConfig) -> Recorder:
+    """The trial's recorder, started, with the trial's metadata."""
+    recorder = Recorder(
+        out,
+        trial_metadata(
+            subject_code=plan.subject_code,
+            session_id=plan.session_id,
+            trial_id=plan.trial_id,
+            config=json.dumps(
+                {
+                    "trial": _plan_json(plan),
+                    "control": asdict(cfg.control),
+                    "adaptation": asdict(cfg.adaptation),
+                }
+            ),
+            zero_offsets_deg=json.dumps(list(plan.zero_offsets_deg)),
+            assist=str(plan.spec.assist).lower(),
+            heel_strikes=plan.heel_strikes.value,
+            device=describe_bus(bus_cfg),
+        ),
+    )
+    recorder.start()
+    return recorder
+
+
+def _build_loop(
+    cfg: Config,
+    cmd: StartTrial,
+    exo: CanExoskeleton,
+    models: list[FrozenTCN],
+    profiles: TorqueProfiles,
+    recorder: Recorder,
+    *,
+    jobs: SendQueue,
+    results: RecvQueue,
+    telemetry: SendQueue,
+    estop: Flag,
+    events: SendQueue,
+    parent_pid: int | None,
+    tick_clock: Any | None,
+) -> ControlLoop:
+    """The trial's 100 Hz loop on ``exo``: its heel-strike detectors, its spec, the
+    adaptation queues when it adapts, and the plan's initial heads."""
+    plan = cmd.plan
+    detectors: list[EventSource] | None = None
+    if plan.heel_strikes is HeelStrikeSource.KINEMATIC:
+        detectors = [KinematicHeelStrikeDetector(cfg.control.rate_hz) for _ in SIDES]
+    spec = LoopSpec(
+        plan.spec,
+        plan.duration_s,
+        task_label=f"{plan.spec.task} {plan.spec.speed_mps:.1f}",
+        zero_offsets_deg=plan.zero_offsets_deg,
+        trial_id=plan.trial_id,
+        label_offset_fraction=label_offset(cfg, plan),
+        label_contra_fusion=label_fusion(cfg, plan),
+    )
+
+    def first_tick(at: float) -> None:
+        events.put(TrialStarted(plan.trial_id, round((at - cmd.requested_at) * 1e3, 1)))
+
+    loop = ControlLoop(
+        cfg,
+        spec,
+        exo,
+        models,
+        profiles,
+        adapt_jobs=jobs if plan.spec.adapt else None,
+        adapt_results=results if plan.spec.adapt else None,
+        recorder=recorder,
+        detectors=detectors,
+        estop=estop,
+        telemetry=telemetry,
+        parent_pid=parent_pid,
+        on_first_tick=first_tick,
+        tick_clock=tick_clock,
+    )
+    if plan.initial_heads:
+        for est, (w, b) in zip(loop.estimators, plan.initial_heads, strict=True):
+            est.set_head(w, b)
+    return loop
+
+
+def _run_loop(
+    cfg: Config,
+    loop: ControlLoop,
+    exo: CanExoskeleton,
+    recorder: Recorder,
+    stop: Flag,
+    estop: Flag,
+    keeper: BusKeeper | None,
+    timing: dict[str, float],
+    t_begin: float,
+    after_stop: Callable[[], None],
+) -> tuple[TrialSummary, RecordingStats, str | None]:
+    """Enable the motors and run ``loop`` to its end (or, e-stopped before it began, not
+    at all); the loop's summary and the closed recording's stats. ``timing`` gets the
+    start's milestones (ms since ``t_begin``)."""
+    enabled = False
+    done = threading.Event()
+    threading.Thread(
+        target=_relay_estop, args=(estop, exo, done), name="estop", daemon=True
+    ).start()
+    try:
+        if not estop.is_set():
+            timing["ready_to_enable_ms"] = round((time.monotonic() - t_begin) * 1e3, 1)
+            if keeper is not None:
+                keeper.hold()
+            with frozen_heap():  # collected before the motors are enabled
+                exo.enter()  # zero command first, then MIT mode (no kick)
+                enabled = True
+                timing["enabled_ms"] = round((time.monotonic() - t_begin) * 1e3, 1)
+                summary = run_guarded(
+                    loop,
+                    stop,
+                    cfg.control.runaway_limit_s,
+                    estop_exo=exo.estop,
+                    after_stop=after_stop,
+                )
+        else:
+            summary = loop.summary()
+            summary["fault"] = "e-stop"
+            summary["fault_kind"] = FaultKind.ESTOP.value
+            summary["never_enabled"] = True
+    finally:
+        done.set()
+        if enabled and exo.enabled:
+            exo.exit()
+        stats, sealed = _close_recording(recorder)
+    return summary, stats, sealed
+
+
+def _complete_summary(
+    summary: TrialSummary,
+    plan: TrialPlan,
+    exo: CanExoskeleton,
+    timing: dict[str, float],
+    stats: RecordingStats,
+    sealed: str | None,
+) -> TrialSummary:
+    """The loop's summary with the start's timing, the recording, the device's
+    unknown frames and faults, the plan and the process; a recording that failed after
+    the loop ended is the trial's storage fault."""
     summary["start"] = timing
     summary["memory_mb"] = {"controller": rss_mb()}
     summary["recording"] = {
