@@ -308,6 +308,39 @@ def sweep(
     protocol = load_protocol(protocol_name, cfg.resolve(cfg.paths.protocols_dir))
     models_dir = cfg.resolve(cfg.paths.models_dir)
     Baseline.load(models_dir)
+    settings = _sweep_settings(cfg, studies)
+    main_method = "manifold_replay" if "manifold_replay" in methods else methods[0]
+    study = Study(
+        protocol,
+        models_dir,
+        heel_strikes=heel_strikes,
+        contra_fusion=cfg.heel_strikes.contralateral_fusion,
+    )
+    configs = [c for _name, c in settings]
+    by_cell = _sweep_outcomes(
+        study, configs, subject_seeds(subjects, seed), methods, executor, quiet
+    )
+    rows = [
+        _sweep_row(name, c, summarise(by_cell[i], methods, protocol), main_method)
+        for i, (name, c) in enumerate(settings)
+    ]
+    result = {
+        "protocol": protocol.name,
+        "subjects": subjects,
+        "seed": seed,
+        "method": main_method,
+        "methods": methods,
+        "heel_strikes": heel_strikes,
+        "settings": rows,
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "sweep.json").write_text(json.dumps(result, indent=2) + "\n")
+    _fig_sweep(rows, out)
+    return result
+
+
+def _sweep_settings(cfg: Config, studies: tuple[str, ...]) -> list[tuple[str, Config]]:
+    """Each setting of the chosen studies: its name and ``cfg`` with that setting."""
     settings: list[tuple[str, Config]] = []
     if "frequency" in studies:
         for cycles in (1, 2, 3, 4):
@@ -325,18 +358,22 @@ def sweep(
         for lr in SWEEP_LEARNING_RATES:
             ad = replace(cfg.adaptation, learning_rate=lr)
             settings.append((f"lr={lr:g}", replace(cfg, adaptation=ad)))
-    main_method = "manifold_replay" if "manifold_replay" in methods else methods[0]
-    seeds = subject_seeds(subjects, seed)
-    tasks = [MethodTask(i, s, m) for i in range(len(settings)) for s in seeds for m in methods]
+    return settings
+
+
+def _sweep_outcomes(
+    study: Study,
+    configs: list[Config],
+    seeds: list[int],
+    methods: list[str],
+    executor: Executor | None,
+    quiet: bool,
+) -> dict[int, list[SubjectOutcome]]:
+    """Every subject's outcome per setting (by its index in ``configs``), assembled as
+    soon as all of ``methods`` have run for that subject and setting."""
+    tasks = [MethodTask(i, s, m) for i in range(len(configs)) for s in seeds for m in methods]
     pending: dict[tuple[int, int], dict[str, MethodResult]] = defaultdict(dict)
-    by_cell: dict[int, list[SubjectOutcome]] = {i: [] for i in range(len(settings))}
-    study = Study(
-        protocol,
-        models_dir,
-        heel_strikes=heel_strikes,
-        contra_fusion=cfg.heel_strikes.contralateral_fusion,
-    )
-    configs = [c for _name, c in settings]
+    by_cell: dict[int, list[SubjectOutcome]] = {i: [] for i in range(len(configs))}
     for res in run_cells(study, configs, tasks, executor, quiet, "sweep"):
         got = pending[(res.task.cell, res.task.subject)]
         got[res.task.method] = res
@@ -352,51 +389,38 @@ def sweep(
                     first.heel_strike_timing,
                 )
             )
-    rows = []
-    for i, (name, c) in enumerate(settings):
-        summary = summarise(by_cell[i], methods, protocol)
-        m = summary[main_method]
-        rows.append(
-            {
-                "setting": name,
-                "cycles_per_update": c.adaptation.cycles_per_update,
-                "trigger_every_heel_strikes": c.adaptation.trigger_every_heel_strikes,
-                "replay_k": c.adaptation.replay_k,
-                "learning_rate": c.adaptation.learning_rate,
-                "testing_phase_rmse_pct": m["phase_rmse_pct"],
-                "testing_torque_rmse_nm": m["torque_rmse_nm"],
+    return by_cell
+
+
+def _sweep_row(name: str, c: Config, summary: dict[str, Any], main_method: str) -> dict[str, Any]:
+    """One setting's row of sweep.json: ``main_method``'s figures, then every method's."""
+    m = summary[main_method]
+    return {
+        "setting": name,
+        "cycles_per_update": c.adaptation.cycles_per_update,
+        "trigger_every_heel_strikes": c.adaptation.trigger_every_heel_strikes,
+        "replay_k": c.adaptation.replay_k,
+        "learning_rate": c.adaptation.learning_rate,
+        "testing_phase_rmse_pct": m["phase_rmse_pct"],
+        "testing_torque_rmse_nm": m["torque_rmse_nm"],
+        "personalization_phase_rmse_pct": round(
+            float(np.mean(m["personalization_phase_rmse_pct"])), 4
+        ),
+        "first_task_phase_rmse_pct": m["personalization_phase_rmse_pct"][0],
+        "update_latency_ms": m["update_latency_ms"],
+        "updates": m["updates"],
+        "methods": {
+            k: {
+                "testing_torque_rmse_nm": v["torque_rmse_nm"],
+                "testing_phase_rmse_pct": v["phase_rmse_pct"],
                 "personalization_phase_rmse_pct": round(
-                    float(np.mean(m["personalization_phase_rmse_pct"])), 4
+                    float(np.mean(v["personalization_phase_rmse_pct"])), 4
                 ),
-                "first_task_phase_rmse_pct": m["personalization_phase_rmse_pct"][0],
-                "update_latency_ms": m["update_latency_ms"],
-                "updates": m["updates"],
-                "methods": {
-                    k: {
-                        "testing_torque_rmse_nm": v["torque_rmse_nm"],
-                        "testing_phase_rmse_pct": v["phase_rmse_pct"],
-                        "personalization_phase_rmse_pct": round(
-                            float(np.mean(v["personalization_phase_rmse_pct"])), 4
-                        ),
-                    }
-                    for k, v in summary.items()
-                },
-                "comparisons": report.comparisons(summary),
             }
-        )
-    result = {
-        "protocol": protocol.name,
-        "subjects": subjects,
-        "seed": seed,
-        "method": main_method,
-        "methods": methods,
-        "heel_strikes": heel_strikes,
-        "settings": rows,
+            for k, v in summary.items()
+        },
+        "comparisons": report.comparisons(summary),
     }
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "sweep.json").write_text(json.dumps(result, indent=2) + "\n")
-    _fig_sweep(rows, out)
-    return result
 
 
 def _fig_sweep(rows: list[dict[str, Any]], out: Path) -> None:
