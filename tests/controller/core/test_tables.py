@@ -97,9 +97,9 @@ def test_every_task_has_its_clinic_limits_and_its_torque_profile() -> None:
 
 def test_the_replay_registry_is_the_one_list_of_methods() -> None:
     from controller.adaptation import adapter as adaptation
-    from controller.adaptation import evaluation
     from controller.adaptation.replay import METHODS, REPLAY_METHODS
     from controller.adaptation.replay.manifold_replay import ManifoldReplay
+    from controller.research import evaluation
 
     # The seed indices are the methods' places in the tuple they replaced: every seeded
     # result (evaluation, sweep) stays what it was.
