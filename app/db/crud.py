@@ -97,12 +97,6 @@ def _require_float(value: object, field: str) -> float:
     return out
 
 
-def _require_bool(value: object, field: str) -> bool:
-    if not isinstance(value, bool):
-        raise InvalidInput(f"must be true or false, got {type(value).__name__}", field=field)
-    return value
-
-
 def _jsonable(value: Any, field: str) -> Any:
     """``value`` as plain JSON data; non-finite floats become null, numpy values plain ones.
 

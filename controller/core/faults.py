@@ -53,11 +53,6 @@ class FaultKind(enum.StrEnum):
         value (the exoskeleton reports ``"<value>: <detail>"``)."""
         return _BUS.get(token, cls.MOTOR)
 
-    @property
-    def ends_trial(self) -> bool:
-        """True for the kinds that end the trial they happen in."""
-        return self not in _ONGOING
-
 
 #: Bus faults by their value; every other one is about a motor.
 _BUS = {
@@ -69,8 +64,6 @@ _BUS = {
     "bus_lost": FaultKind.BUS_LOST,
     "malformed_sensor_frame": FaultKind.SENSOR,
 }
-
-_ONGOING = frozenset({FaultKind.ADAPTATION_EXITED, FaultKind.MOTOR_WATCHDOG, FaultKind.COMMAND_GAP})
 
 
 @dataclass(frozen=True)

@@ -77,12 +77,12 @@ class TrialSpec:
             try:
                 object.__setattr__(self, "task", parse_task(str(self.task)))
             except ValueError as exc:
-                raise TrialSpecError("task", _sentence(str(exc))) from None
+                raise TrialSpecError("task", as_sentence(str(exc))) from None
         if self.heel_strikes is not None and not isinstance(self.heel_strikes, HeelStrikeSource):
             try:
                 source = HeelStrikeSource.parse(str(self.heel_strikes))
             except ValueError as exc:
-                raise TrialSpecError("heel_strikes", _sentence(str(exc))) from None
+                raise TrialSpecError("heel_strikes", as_sentence(str(exc))) from None
             object.__setattr__(self, "heel_strikes", source)
         for name in ("speed_mps", "incline_deg"):
             object.__setattr__(self, name, _number(name, getattr(self, name)))
@@ -165,7 +165,8 @@ def _number(name: str, value: object) -> float:
     return float(value)
 
 
-def _sentence(text: str) -> str:
+def as_sentence(text: str) -> str:
+    """``text`` as one sentence for a clinician: capitalised, ending in a full stop."""
     text = text.strip()
     text = text[:1].upper() + text[1:]
     return text if text.endswith((".", "!", "?")) else text + "."

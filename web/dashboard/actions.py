@@ -19,7 +19,7 @@ from app.clinic.visits import ExportFile, Progress, Review, VisitRow
 from app.db import crud
 from controller.core.config import ClinicConfig
 from controller.core.messages import BinInfo
-from controller.core.spec import TrialSpec, TrialSpecError
+from controller.core.spec import TrialSpec, TrialSpecError, as_sentence
 from controller.core.tasks import TASK_TABLE, parse_task
 
 log = logging.getLogger(__name__)
@@ -67,20 +67,14 @@ class Refused(Exception):
         self.sentence = sentence
 
 
-def _sentence(text: str) -> str:
-    text = text.strip()
-    text = text[:1].upper() + text[1:]
-    return text if text.endswith((".", "!", "?")) else text + "."
-
-
 def readable(exc: BaseException, doing: str) -> str:
     """One sentence for the page: the refusal's own message, or a generic one."""
     if isinstance(exc, Refused):
         return exc.sentence
     if isinstance(exc, crud.DomainError):
-        return _sentence(exc.message)
+        return as_sentence(exc.message)
     if isinstance(exc, RuntimeUnavailable):
-        return _sentence(str(exc)) + " Check the device and try again."
+        return as_sentence(str(exc)) + " Check the device and try again."
     return (
         f"Something went wrong while {doing}; nothing else was changed. Try again; if it "
         "happens again, note the time and tell the technical contact (it is in the "

@@ -45,7 +45,7 @@ from app.clinic.visits import BringUp, Progress, Review, TrialRow, VisitRow
 from app.settings import Settings
 from controller.control.torque import TorqueProfiles
 from controller.core.messages import SIDES, TelemetryBatch, TrialState
-from controller.core.spec import TrialSpec, TrialSpecError
+from controller.core.spec import TrialSpec, TrialSpecError, as_sentence
 from controller.core.tasks import TASK_NAMES, TASK_TABLE, parse_task
 from web.dashboard import gate, live
 from web.dashboard.actions import (
@@ -908,7 +908,7 @@ class Dashboard:
         except TrialSpecError as exc:
             raise Refused(exc.sentence) from None
         except ValueError as exc:  # a task the dropdown does not offer
-            raise Refused(f"{str(exc)[:1].upper()}{str(exc)[1:]}.") from None
+            raise Refused(as_sentence(str(exc))) from None
         visit = self._visit_row()
         zeroed = bool(visit and visit.bringup.zeroed) or bool((self.session or {}).get("zeroed"))
         sess_id = (self.session or {}).get("id")
