@@ -40,7 +40,6 @@ from controller.research.evaluation import (
     _init_worker,
     _work,
     load_profiles,
-    prepare_subject,
     run_prepared,
 )
 
@@ -154,7 +153,7 @@ def _prepare_task(study: Study, baseline: Baseline, subject: int) -> PreparedSub
     import torch
 
     torch.set_num_threads(1)
-    return prepare_subject(study.protocol, baseline, subject, study.heel_strikes)
+    return study.prepare(baseline, subject)
 
 
 def _run_task(

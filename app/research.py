@@ -35,6 +35,7 @@ from controller.research.evaluation import (
     stream_side,
     subject_seeds,
     summarise,
+    summarise_event_figures,
 )
 from controller.research.protocol import Protocol, load_protocol
 from controller.sim import gait
@@ -159,6 +160,7 @@ def evaluate_protocol(
         "realtime_factor": round(simulated / wall, 1),
         "zeroing": protocol.zeroing.__dict__,
         "methods": summary,
+        "events": summarise_event_figures(outcomes, methods),
         "improvement_pct": improvement(summary),
         "comparisons": report.comparisons(summary),
         "statistics": report.statistics(summary),
@@ -315,6 +317,7 @@ def sweep(
         models_dir,
         heel_strikes=heel_strikes,
         contra_fusion=cfg.heel_strikes.contralateral_fusion,
+        assist=cfg.assist,
     )
     configs = [c for _name, c in settings]
     by_cell = _sweep_outcomes(

@@ -276,6 +276,7 @@ def run_grid(
             models_dir,
             heel_strikes=grid.heel_strikes,
             contra_fusion=cfg.heel_strikes.contralateral_fusion,
+            assist=cfg.assist,
         )
         got: dict[tuple[int, int, str], list[SubjectOutcome]] = defaultdict(list)
         new_file = not csv_path.exists()

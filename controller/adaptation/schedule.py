@@ -76,6 +76,12 @@ class AdaptationSchedule:
         last = list(self._strikes)[-(self.cycles + 1) :]
         return Due(tick, tuple(t for t, _ in last), tuple(lab for _, lab in last))
 
+    def interrupt(self) -> None:
+        """The gait was interrupted (the patient stopped): no cycle spans the pause, so
+        the next update waits for ``cycles`` whole cycles after walking resumes."""
+        self._strikes.clear()
+        self._held = None
+
     def last_cycle(self) -> tuple[int, int] | None:
         """The last two heel strikes' ticks (the cycle just ended), or None."""
         if len(self._strikes) < 2:

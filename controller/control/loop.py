@@ -24,6 +24,7 @@ runs in a thread in tests and as the controller process in production.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import queue
 import sys
@@ -36,6 +37,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from controller.adaptation.schedule import AdaptationSchedule
+from controller.control.assist import AssistGate
 from controller.control.gait_events import ContraFusion, refine_heel_strikes
 from controller.control.safety import InputGuard, InputLimits, InputStatus, TorqueGuard
 from controller.control.stats import LabelPhaseError, LoopStats
@@ -195,6 +197,7 @@ class ControlLoop:
         parent_pid: int | None = None,
         on_first_tick: Callable[[float], None] | None = None,
         tick_clock: Any | None = None,
+        speed: Any | None = None,
     ) -> None:
         self.cfg, self.spec, self.exo = cfg, spec, exo
         self.profiles = profiles
@@ -249,6 +252,21 @@ class ControlLoop:
         self.schedule = [AdaptationSchedule.from_config(cfg.adaptation) for _ in SIDES]
         self.phase = [math.nan, math.nan]
         self.tick = 0
+        # Assistance that follows the patient (controller/control/assist.py).
+        gated = spec.trial.gated(cfg.assist.enabled)
+        self.gate = AssistGate(dataclasses.replace(cfg.assist, enabled=gated), self.rate_hz)
+        self._walking = [False, False]
+        self._scale = (1.0, 1.0)
+        #: Shared with the runtime (a ``multiprocessing`` double): the belt speed the
+        #: profile scales with, which a clinician may change during the trial; None:
+        #: the trial's speed throughout.
+        self.speed_value = speed
+        self.speed_mps = spec.speed_mps
+        self.assist_ticks = [0, 0]
+        self.held_ticks = [0, 0]
+        self.reduced_ticks = [0, 0]
+        self.assist_events: list[dict[str, Any]] = []
+        self.speed_changes: list[dict[str, Any]] = []
         # statistics
         # Per-tick statistics in compact float arrays: a 4 h clinic trial is 1.4 M ticks.
         # Fixed memory however long the trial (a clinic trial may run 4 h = 1.44 M ticks).
@@ -302,12 +320,13 @@ class ControlLoop:
                     continue
             self.holds[s] += 1  # zero-order hold of the last estimate
         self.label_error.push(self.tick, self.phase[0], self.phase[1])
-        strikes = self._heel_strikes(reading, ok)
+        strikes = self._gate(hist, self._heel_strikes(reading, ok))
         for s in range(2):
             if strikes[s]:
                 self._on_heel_strike(s, now_s)
         self._send_pending()
-        wanted = self.profiles.torque_nm(self.spec.task, self.spec.speed_mps, np.array(self.phase))
+        self._follow_speed()
+        wanted = self.profiles.torque_nm(self.spec.task, self.speed_mps, np.array(self.phase))
         for s in range(2):
             if self.inputs[s].faulted and not self.torque[s].faulted:
                 self._set_fault(FaultKind.ENCODER, f"{SIDES[s]} encoder input bad for too long")
@@ -318,7 +337,7 @@ class ControlLoop:
             wanted = np.zeros(2)  # transparent: estimate and adapt, never assist
         self._check_gap()
         cmd = tuple(
-            self.torque[s](float(wanted[s]), ok[s] and math.isfinite(self.phase[s]))
+            self.torque[s](float(wanted[s]), ok[s] and math.isfinite(self.phase[s]), self._scale[s])
             for s in range(2)
         )
         # The tick is recorded at the moment its command went out: a process stopped
@@ -329,6 +348,49 @@ class ControlLoop:
         self._record(reading, cmd, strikes, sent_ns)
         self.tick += 1
         return cmd[0], cmd[1]
+
+    def _gate(self, hip: list[float], strikes: tuple[bool, bool]) -> tuple[bool, bool]:
+        """The walking state and confidence of both sides: the assist scale asked of the
+        torque guards, and the heel strikes that are steps (none while the hips are
+        still). A side that stops walking interrupts its adaptation schedule: no update
+        spans a pause."""
+        scale, steps = self.gate.update(
+            self.tick, (hip[0], hip[1]), (self.phase[0], self.phase[1]), strikes
+        )
+        self._scale = scale
+        t_s = self.tick / self.rate_hz
+        for s in range(2):
+            g = self.gate.sides[s]
+            if g.walking != self._walking[s]:
+                self._walking[s] = g.walking
+                if not g.walking:
+                    self.schedule[s].interrupt()
+                word = "walking" if g.walking else g.state.value
+                self.assist_events.append({"t_s": round(t_s, 2), "side": SIDES[s], "state": word})
+                if len(self.assist_events) > 200:
+                    del self.assist_events[1:101]  # the first and the latest, bounded
+                self._log("info", f"{SIDES[s]}: {word} at {t_s:.2f} s")
+            in_force = self.torque[s].assist
+            if in_force >= 0.999:
+                self.assist_ticks[s] += 1
+            elif in_force <= 0.001:
+                self.held_ticks[s] += 1
+            else:
+                self.reduced_ticks[s] += 1
+        return steps
+
+    def _follow_speed(self) -> None:
+        """The belt speed the profile scales with, as the clinician set it (recorded)."""
+        if self.speed_value is None:
+            return
+        speed = float(self.speed_value.value)
+        if speed == self.speed_mps or not math.isfinite(speed) or speed <= 0.0:
+            return
+        self.speed_mps = speed
+        t_s = round(self.tick / self.rate_hz, 2)
+        self.speed_changes.append({"t_s": t_s, "speed_mps": speed})
+        self._emit(topics.TrialSpeed(speed, "change"))
+        self._log("info", f"speed {speed:g} m/s from {t_s:.2f} s")
 
     def _check_gap(self) -> None:
         """Just before a send: was the last one long enough ago for the motors' watchdog
@@ -596,6 +658,20 @@ class ControlLoop:
                 )
         if truth is not None:
             self._emit(topics.SimTruth(truth[0], truth[1]), sent_ns)
+        g = self.gate.sides
+        self._emit(
+            topics.AssistState(
+                g[0].walking,
+                g[1].walking,
+                round(g[0].confidence, 3),
+                round(g[1].confidence, 3),
+                round(self.torque[0].assist, 3),
+                round(self.torque[1].assist, 3),
+                g[0].state.value,
+                g[1].state.value,
+            ),
+            sent_ns,
+        )
 
     def _telemetry(self, reading: Reading, cmd: tuple[float, ...]) -> None:
         """Batch samples and offer them to the dashboard at 20 Hz, never waiting."""
@@ -624,6 +700,8 @@ class ControlLoop:
             loop=self._health(),
             updates=tuple(self._tele_updates),
             faults=(self.fault,) if self.fault else (),
+            assist=self.gate.states(),
+            speed_mps=self.speed_mps,
         )
         self._tele_n = 0
         self._tele_updates = []
@@ -760,6 +838,20 @@ class ControlLoop:
         self.exo.send(cmd)
         self._emit(topics.TorqueCommand(cmd[0], cmd[1], math.nan, math.nan))
 
+    def _assist_summary(self) -> dict[str, Any]:
+        """Time assisted, held and reduced per side, the walking-state changes with their
+        times, and the speed changes."""
+        dt = 1.0 / self.rate_hz
+        return {
+            "gated": self.gate.cfg.enabled,
+            "assisted_s": {SIDES[s]: round(self.assist_ticks[s] * dt, 2) for s in range(2)},
+            "held_s": {SIDES[s]: round(self.held_ticks[s] * dt, 2) for s in range(2)},
+            "reduced_s": {SIDES[s]: round(self.reduced_ticks[s] * dt, 2) for s in range(2)},
+            "events": list(self.assist_events),
+            "speed_changes": list(self.speed_changes),
+            "speed_mps": self.speed_mps,
+        }
+
     def _loop_stats(self) -> dict[str, Any]:
         return {
             "ticks": self.tick,
@@ -797,6 +889,7 @@ class ControlLoop:
                 "latency_ms": st["latency_ms"],
             },
             "heel_strikes": {SIDES[s]: self.strike_count[s] for s in range(2)},
+            "assist": self._assist_summary(),
             "phase_vs_truth": st["phase_vs_truth"],
             "phase_vs_labels": label,
             "label_phase_rmse_pct": label["late_rmse_pct"],

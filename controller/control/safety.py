@@ -93,7 +93,13 @@ class TorqueGuard:
     """Clamp, slew-limit and fade the commanded torque; zero forever after a fault."""
 
     def __init__(
-        self, limit_nm: float, slew_nm_per_s: float, rate_hz: float, fade_s: float = 0.2
+        self,
+        limit_nm: float,
+        slew_nm_per_s: float,
+        rate_hz: float,
+        fade_s: float = 0.2,
+        assist_fade_out_s: float = 0.15,
+        assist_fade_in_s: float = 0.5,
     ) -> None:
         if not 0 < limit_nm <= 22.0:
             raise ValueError(f"torque limit must be in (0, 22] N·m, got {limit_nm}")
@@ -101,6 +107,11 @@ class TorqueGuard:
         self.max_step_nm = slew_nm_per_s / rate_hz
         self.fade_step = 1.0 / max(fade_s * rate_hz, 1.0)
         self.gain = 0.0  # ramps in at the start as well: no torque step on enable
+        #: The assist scale in force (controller/control/assist.py), faded towards the
+        #: scale asked for: down within ``assist_fade_out_s``, up over ``assist_fade_in_s``.
+        self.assist = 1.0
+        self.assist_down = 1.0 / max(assist_fade_out_s * rate_hz, 1.0)
+        self.assist_up = 1.0 / max(assist_fade_in_s * rate_hz, 1.0)
         self.last_nm = 0.0
         self.faulted = False
         self.max_abs_sent_nm = 0.0
@@ -109,8 +120,14 @@ class TorqueGuard:
     def from_config(cls, cfg: Config) -> TorqueGuard:
         """The guard every commanded torque passes: the configured limit (see
         :func:`torque_limit_nm`), slew limit and rate."""
-        c = cfg.control
-        return cls(torque_limit_nm(cfg), c.slew_limit_nm_per_s, c.rate_hz)
+        c, a = cfg.control, cfg.assist
+        return cls(
+            torque_limit_nm(cfg),
+            c.slew_limit_nm_per_s,
+            c.rate_hz,
+            assist_fade_out_s=a.fade_out_s,
+            assist_fade_in_s=a.fade_in_s,
+        )
 
     def latch_fault(self) -> None:
         self.faulted = True
@@ -121,8 +138,14 @@ class TorqueGuard:
         self.gain = 0.0
         self.last_nm = 0.0
 
-    def __call__(self, wanted_nm: float, inputs_ok: bool) -> float:
-        """The torque to send this tick."""
+    def __call__(self, wanted_nm: float, inputs_ok: bool, assist: float = 1.0) -> float:
+        """The torque to send this tick; ``assist`` (0..1) is the assist scale the gate
+        asks for (the guard fades to it, never steps)."""
+        want = min(1.0, max(0.0, assist)) if math.isfinite(assist) else 0.0
+        if want < self.assist:
+            self.assist = max(want, self.assist - self.assist_down)
+        else:
+            self.assist = min(want, self.assist + self.assist_up)
         if self.faulted or not math.isfinite(wanted_nm):
             target, self.gain = 0.0, 0.0
         else:
@@ -131,7 +154,8 @@ class TorqueGuard:
                 if inputs_ok
                 else max(0.0, self.gain - self.fade_step)
             )
-            target = max(-self.limit_nm, min(self.limit_nm, wanted_nm)) * self.gain
+            wanted = max(-self.limit_nm, min(self.limit_nm, wanted_nm))
+            target = wanted * self.gain * self.assist
         if self.faulted:
             out = 0.0  # a fault means zero now, not a slew-limited ramp
         else:

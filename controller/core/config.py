@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from controller.adaptation.replay import METHODS
+from controller.core.events import EventError, TrialEvent, check_sequence
 from controller.core.tables import DEVICE_NAMES, HEEL_STRIKE_CONFIG_NAMES, HeelStrikeSource
 from controller.core.tasks import TASK_NAMES
 from controller.hardware.motor_models import MOTOR_MODELS, MitLimits, MitRanges, MotorModel
@@ -108,6 +109,68 @@ class AdaptationConfig:
     #: The gate's floor (%): the paper's rmse_low_pct, below which a bin is not replayed.
     gate_floor_pct: float = 2.5
     seed: int = 0
+
+
+@dataclass(frozen=True)
+class AssistConfig:
+    """``[assist]``: assistance that follows the patient (controller/control/assist.py):
+    none while they stand, less while the estimate is unsure, back after confident
+    strides. Thresholds were set on the development seed of ``paper-events`` (seed 0)
+    and checked on held-out seeds (README, "Patients who stop")."""
+
+    #: Gate the torque by walking state and confidence (False: assist whatever the patient does).
+    enabled: bool = True
+    #: Both hips still - each one's range below still_range_deg over this window and,
+    #: on a zeroed visit, its mean within still_posture_deg of the standing zero: standing.
+    still_window_s: float = 0.25
+    still_range_deg: float = 5.0
+    still_posture_deg: float = 6.0
+    #: Without zeroing the posture is unknown: the range alone, over a longer window.
+    still_window_unzeroed_s: float = 0.4
+    still_range_unzeroed_deg: float = 4.0
+    #: No heel strike for this many recent strides: not walking.
+    step_gap_factor: float = 1.6
+    #: A gap between heel strikes longer than this is no stride (a pause).
+    max_stride_s: float = 4.0
+    #: Confident strides before assistance returns (after a stop or an unsure stride).
+    confident_strides: int = 2
+    #: A stride whose estimate, less its mean offset from the stride's own backward labels,
+    #: spreads by more than this (SD, % of the cycle; steady walking: 1-3 %) is not confident.
+    stride_spread_pct: float = 10.0
+    #: Unsure: the estimate disagrees with the stride clock by this much (% of the cycle) ...
+    disagree_pct: float = 25.0
+    #: ... or the hip is this far from the patient's recent strides at the estimated phase.
+    residual_deg: float = 10.0
+    #: Assistance while unsure, as a fraction of the profile.
+    reduced_scale: float = 0.25
+    #: Fading out (when the patient stops) and back in, s.
+    fade_out_s: float = 0.15
+    fade_in_s: float = 0.5
+
+
+@dataclass(frozen=True)
+class SimEventConfig:
+    """One ``[[sim.events]]`` entry: what the simulated patient does at trial time
+    ``at_s`` (controller/core/events.py)."""
+
+    at_s: float
+    kind: str
+    speed_mps: float = 0.0
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """``[sim]``: the simulated exoskeleton (``device = "sim"``)."""
+
+    #: What the simulated patient does in every trial, by trial time (stop, walk, trip,
+    #: speed; controller/core/events.py). A test or a demonstration can also make the
+    #: patient stop or walk now, through the API (``POST /api/sim/patient``).
+    events: tuple[SimEventConfig, ...] = ()
+
+    def trial_events(self) -> tuple[TrialEvent, ...]:
+        return check_sequence(
+            [TrialEvent(e.at_s, e.kind, e.speed_mps) for e in self.events], "sim.events"
+        )
 
 
 @dataclass(frozen=True)
@@ -311,6 +374,8 @@ class Config:
     control: ControlConfig = field(default_factory=ControlConfig)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     adaptation: AdaptationConfig = field(default_factory=AdaptationConfig)
+    assist: AssistConfig = field(default_factory=AssistConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
     paths: PathsConfig = field(default_factory=PathsConfig)
     clinic: ClinicConfig = field(default_factory=ClinicConfig)
     storage: StorageConfig = field(default_factory=StorageConfig)
@@ -448,6 +513,11 @@ def validate(cfg: Config) -> None:
         raise ConfigError("control.rate_hz must be positive")
     _validate_realtime(cfg.control)
     _validate_stalls(cfg.control)
+    _validate_assist(cfg.assist)
+    try:
+        cfg.sim.trial_events()
+    except EventError as exc:
+        raise ConfigError(str(exc)) from None
     est = cfg.estimator
     if est.kernel_size < 2 or not est.dilations or min(est.dilations) < 1:
         raise ConfigError("estimator.kernel_size must be >= 2 and dilations positive integers")
@@ -491,6 +561,40 @@ def _validate_realtime(c: ControlConfig) -> None:
         raise ConfigError(
             f"control.runaway_limit_s must be in [{5 * period:g}, 10] s (at least five "
             f"periods), got {c.runaway_limit_s}"
+        )
+
+
+def _validate_assist(a: AssistConfig) -> None:
+    positive = (
+        "still_window_s",
+        "still_range_deg",
+        "still_posture_deg",
+        "still_window_unzeroed_s",
+        "still_range_unzeroed_deg",
+        "step_gap_factor",
+        "max_stride_s",
+        "stride_spread_pct",
+        "disagree_pct",
+        "residual_deg",
+        "fade_out_s",
+        "fade_in_s",
+    )
+    for name in positive:
+        value = getattr(a, name)
+        if not (math.isfinite(value) and value > 0):
+            raise ConfigError(f"assist.{name} must be a positive number, got {value}")
+    if not 0.0 <= a.reduced_scale <= 1.0:
+        raise ConfigError(f"assist.reduced_scale must be in [0, 1], got {a.reduced_scale}")
+    if not 0 <= a.confident_strides <= 10:
+        raise ConfigError(f"assist.confident_strides must be in 0..10, got {a.confident_strides}")
+    if a.fade_out_s > 0.5:
+        raise ConfigError(
+            f"assist.fade_out_s must be at most 0.5 s (zero torque within 0.5 s of the last "
+            f"step), got {a.fade_out_s}"
+        )
+    if a.step_gap_factor < 1.2:
+        raise ConfigError(
+            f"assist.step_gap_factor must be at least 1.2 strides, got {a.step_gap_factor}"
         )
 
 

@@ -211,6 +211,10 @@ class TelemetryBatch:
     loop: LoopHealth
     updates: tuple[UpdateReport, ...] = ()
     faults: tuple[str, ...] = ()
+    #: What the assist gate does per side, in words (controller/control/assist.py).
+    assist: tuple[str, str] | None = None
+    #: The speed the profile scales with now (the clinician may change it mid-trial).
+    speed_mps: float | None = None
 
 
 # --- controller commands ----------------------------------------------------------------

@@ -65,6 +65,11 @@ class TrialSpec:
         "where heel strikes come from for this trial; left out: the configured "
         "[heel_strikes] source",
     )
+    assist_gating: bool | None = option(
+        None,
+        "follow the patient: no torque while they stand, less while the estimate is unsure "
+        "(controller/control/assist.py); left out: the configured [assist] enabled",
+    )
     note: str = option(
         "",
         "the clinician's free-text note on this trial (kept with it, exported, recorded)",
@@ -90,6 +95,11 @@ class TrialSpec:
             if not isinstance(getattr(self, name), bool):
                 value = getattr(self, name)
                 raise TrialSpecError(name, f"{name} must be true or false, got {value!r}.")
+        if self.assist_gating is not None and not isinstance(self.assist_gating, bool):
+            value = self.assist_gating
+            raise TrialSpecError(
+                "assist_gating", f"assist_gating must be true, false or left out, got {value!r}."
+            )
         if not isinstance(self.note, str):
             raise TrialSpecError("note", f"note must be text, got {self.note!r}.")
         object.__setattr__(self, "note", self.note.strip())
@@ -136,6 +146,11 @@ class TrialSpec:
                 f"{NOTE_MAX_CHARS}: shorten it.",
             )
         return self
+
+    def gated(self, configured: bool) -> bool:
+        """Whether this trial's assistance follows the patient: the trial's choice, else
+        the configuration's (``[assist] enabled``)."""
+        return configured if self.assist_gating is None else self.assist_gating
 
     def with_source(self, configured: str) -> TrialSpec:
         """The heel-strike source filled in from the configuration when the trial named none

@@ -58,6 +58,9 @@ class TrialSummary(TypedDict, total=False):
     loop: LoopSummary
     adaptation: AdaptationSummary
     heel_strikes: dict[str, int]
+    #: Assistance that follows the patient: time assisted / held / reduced per side, the
+    #: walking-state changes with their times, speed changes (controller/control/loop.py).
+    assist: dict[str, Any]
     phase_vs_truth: dict[str, Any]
     phase_vs_labels: dict[str, Any]
     label_phase_rmse_pct: float | None

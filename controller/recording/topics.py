@@ -188,6 +188,41 @@ class SimTruth(Message):
     right_phase_pct: float = doc("True right gait phase, percent.")
 
 
+ASSIST_STATES = (
+    "assisting",
+    "held: patient standing",
+    "held: no steps",
+    "held: waiting for confident strides",
+    "reduced: estimate unsure",
+    "gating off",
+)
+
+
+@dataclass(slots=True)
+class AssistState(Message):
+    TOPIC = "/assist/state"
+    DESCRIPTION = (
+        "Whether the patient walks, how far the estimate can be trusted, and the assist "
+        "scale in force, per side (controller/control/assist.py)."
+    )
+    left_walking: bool = doc("Left: the patient walks (hips move, steps come).")
+    right_walking: bool = doc("Right: the patient walks.")
+    left_confidence: float = doc("Left estimate's confidence, 0..1.")
+    right_confidence: float = doc("Right estimate's confidence, 0..1.")
+    left_scale: float = doc("Left assist scale in force (after the fade), 0..1.")
+    right_scale: float = doc("Right assist scale in force, 0..1.")
+    left_state: str = doc("Left, in words.", enum=ASSIST_STATES)
+    right_state: str = doc("Right, in words.", enum=ASSIST_STATES)
+
+
+@dataclass(slots=True)
+class TrialSpeed(Message):
+    TOPIC = "/trial/speed"
+    DESCRIPTION = "The belt speed the assistance profile scales with, when it changes."
+    speed_mps: float = doc("Speed, m/s.")
+    source: str = doc("Who set it: start, or a change asked for during the trial.")
+
+
 #: Every recorded message type, in channel order.
 MESSAGES: tuple[type[Message], ...] = (
     HipAngles,
@@ -199,6 +234,8 @@ MESSAGES: tuple[type[Message], ...] = (
     LoopStats,
     Log,
     SimTruth,
+    AssistState,
+    TrialSpeed,
 )
 
 

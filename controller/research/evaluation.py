@@ -56,7 +56,7 @@ from controller.control.gait_events import (
     timing_error,
 )
 from controller.control.torque import TorqueProfiles
-from controller.core.config import Config
+from controller.core.config import AssistConfig, Config
 from controller.core.tables import (
     EVALUATION_HEEL_STRIKE_NAMES,
     KINEMATIC_CALIBRATED,
@@ -64,6 +64,13 @@ from controller.core.tables import (
 )
 from controller.estimator.phase import phase_from_cos_sin
 from controller.estimator.tcn import TCN, head_numpy, phase_rmse_pct, stream_features
+from controller.research.events import (
+    SideFigures,
+    interruptions,
+    run_gate,
+    side_figures,
+    summarise_events,
+)
 from controller.research.protocol import PAIR_NAMES, Protocol, TrialSpec, Zeroing, pair_name
 from controller.sim import gait
 
@@ -141,6 +148,8 @@ class TrialOutcome:
     retention_torque_rmse_nm: list[float] | None = None
     #: Updates the stability-plasticity gate skipped in this trial.
     skipped: int = 0
+    #: Trials with events: the gate's figures per side (controller/research/events.py).
+    events: list[SideFigures] | None = None
 
 
 @dataclass
@@ -182,6 +191,7 @@ def stream_side(
     heel_strikes: NDArray[np.int64] | None = None,
     label_strikes: NDArray[np.int64] | None = None,
     adapt: bool = True,
+    interrupts: NDArray[np.int64] | None = None,
 ) -> FloatArray:
     """Phase estimates (%) for one side of a trial, adapting from sample ``start`` on.
 
@@ -201,7 +211,8 @@ def stream_side(
         return adapter.predict_phase(feats)
     est = np.full(n, np.nan)
     t_prev = 0
-    for due in scheduled_updates(cfg, rec, side, start, heel_strikes, label_strikes):
+    dues = scheduled_updates(cfg, rec, side, start, heel_strikes, label_strikes, interrupts)
+    for due in dues:
         if not due.fits(rf):
             continue
         bounds = np.asarray(due.labels, dtype=np.int64)
@@ -232,13 +243,16 @@ def scheduled_updates(
     start: int,
     heel_strikes: NDArray[np.int64] | None = None,
     label_strikes: NDArray[np.int64] | None = None,
+    interrupts: NDArray[np.int64] | None = None,
 ) -> list[Due]:
     """The updates of one side of a trial, as the control loop's schedule emits them:
     the heel strikes from sample ``start`` on (the recording's force-plate events, or
     ``heel_strikes``) fed one by one to an :class:`AdaptationSchedule`, each labelled
     at its ``label_strikes`` entry (default: itself). A retrospectively labelled heel
     strike (kinematic) is fed at the tick its label is known, the tick the loop's
-    held update leaves."""
+    held update leaves. ``interrupts``: ticks where the loop's gate saw the patient stop
+    walking; the schedule is interrupted there as the loop's is (no update spans a
+    pause)."""
     hs = rec.heel_strike_indices(side) if heel_strikes is None else heel_strikes
     lab = hs if label_strikes is None else np.asarray(label_strikes, dtype=np.int64)
     if len(lab) != len(hs):
@@ -246,7 +260,12 @@ def scheduled_updates(
     keep = hs >= start
     schedule = AdaptationSchedule.from_config(cfg.adaptation)
     out = []
+    stops = [] if interrupts is None else sorted(int(t) for t in interrupts)
+    prev = -1
     for tick, label in zip(hs[keep].tolist(), lab[keep].tolist(), strict=True):
+        if any(prev < t <= tick for t in stops):
+            schedule.interrupt()
+        prev = tick
         due = schedule.heel_strike(int(tick), int(label))
         if due is not None:
             out.append(due)
@@ -267,6 +286,9 @@ class PreparedCase:
     feats: list[list[FloatArray]]  # per trial, per side: (n, channels) frozen features
     strikes: list[list[NDArray[np.int64]]] | None  # per trial, per side (not force plate)
     labels: list[list[NDArray[np.int64]]] | None  # label times of those triggers
+    #: Per trial, per side: the ticks where the loop's gate saw the patient stop walking
+    #: (its adaptation schedule is interrupted there; none in steady walking).
+    interrupts: list[list[NDArray[np.int64]]] = field(default_factory=list)
 
 
 @dataclass
@@ -286,14 +308,30 @@ class PreparedSubject:
     heel_strike_timing: list[dict[str, float]] = field(default_factory=list)
 
 
+def _interrupts(
+    cfg: AssistConfig, rec: gait.GaitRecording, strikes: Sequence[NDArray[np.int64]] | None
+) -> list[NDArray[np.int64]]:
+    """Where the loop's gate sees each side stop walking (from the hips and the heel
+    strikes alone: the walking state does not depend on the estimate)."""
+    hs = rec.heel_strike
+    if strikes is not None:
+        hs = np.zeros((len(rec), 2), dtype=bool)
+        for s in range(2):
+            hs[strikes[s][strikes[s] < len(rec)], s] = True
+    runs = run_gate(cfg, rec.hip_deg, np.full((len(rec), 2), np.nan), hs, rec.rate_hz)
+    return [interruptions(r.walking) for r in runs]
+
+
 def prepare_subject(
     protocol: Protocol,
     baseline: Baseline,
     subject_seed: int,
     heel_strike_source: str = HeelStrikeSource.FORCE_PLATE.value,
+    cfg_assist: AssistConfig | None = None,
 ) -> PreparedSubject:
     """Simulate the protocol's trials of one subject and compute their frozen features,
     and the heel strikes (triggers, label times, their timing error) of its source."""
+    cfg_assist = cfg_assist or AssistConfig()
     subject = gait.make_subject(protocol.population, subject_seed, protocol.variability)
     cases: list[PreparedCase] = []
     latents: dict[str, list[FloatArray]] = defaultdict(list)
@@ -310,6 +348,7 @@ def prepare_subject(
                     [t.segment],
                     seed=_seed_for(subject_seed, case_idx, k),
                     variability=protocol.variability,
+                    events=t.events,
                 ),
                 protocol.zeroing,
                 _seed_for(subject_seed, case_idx, k, 0x2E),
@@ -348,7 +387,9 @@ def prepare_subject(
             fusion=baseline.contra_fusion,
         )
         timing_all.extend(timing)
-        cases.append(PreparedCase(forgetting, trials, recs, feats, strikes, labels))
+        interrupts = [_interrupts(cfg_assist, r, None if strikes is None else strikes[k])
+                      for k, r in enumerate(recs)]  # fmt: skip
+        cases.append(PreparedCase(forgetting, trials, recs, feats, strikes, labels, interrupts))
     return PreparedSubject(
         subject=subject_seed,
         cases=cases,
@@ -385,6 +426,7 @@ def run_prepared(
             delay_ticks,
             case.strikes,
             case.labels,
+            case.interrupts,
         )
         for case in prepared.cases
     ]
@@ -420,7 +462,7 @@ def run_subject(
     delay_ticks: int = 1,
     heel_strike_source: str = HeelStrikeSource.FORCE_PLATE.value,
 ) -> SubjectOutcome:
-    prepared = prepare_subject(protocol, baseline, subject_seed, heel_strike_source)
+    prepared = prepare_subject(protocol, baseline, subject_seed, heel_strike_source, cfg.assist)
     by_method = {
         m: run_prepared(cfg, protocol, baseline, profiles, prepared, m, delay_ticks)
         for m in methods
@@ -595,9 +637,17 @@ def _score(
     torque against the trial's profile evaluated at the true phase, as in the paper."""
     truth = rec.phase_pct[start:, side]
     spec = trial.spec
-    cmd = profiles.torque_nm(spec.task, spec.speed_mps, est[start:])
-    ref = profiles.torque_nm(spec.task, spec.speed_mps, truth)
-    return phase_rmse_pct(est[start:], truth), float(np.sqrt(np.mean((cmd - ref) ** 2)))
+    est = est[start:]
+    speed: float | FloatArray = spec.speed_mps
+    if trial.events:
+        # The patient stops (no true phase while standing: those samples are not
+        # scored) and the belt speed changes (the profile follows it).
+        walking = np.isfinite(truth)
+        est, truth = est[walking], truth[walking]
+        speed = rec.speed_mps[start:][walking]
+    cmd = profiles.torque_nm(spec.task, speed, est)
+    ref = profiles.torque_nm(spec.task, speed, truth)
+    return phase_rmse_pct(est, truth), float(np.sqrt(np.mean((cmd - ref) ** 2)))
 
 
 def _run_method(
@@ -614,6 +664,7 @@ def _run_method(
     delay_ticks: int,
     strikes: list[list[NDArray[np.int64]]] | None = None,
     labels: list[list[NDArray[np.int64]]] | None = None,
+    interrupts: list[list[NDArray[np.int64]]] | None = None,
 ) -> MethodRun:
     """Stream one forgetting case; testing trials are scored in both test modes.
 
@@ -637,6 +688,7 @@ def _run_method(
         if testing and frozen is None:
             frozen = copy.deepcopy(adapters)
         phase_err, torque_err, ret_phase, ret_torque = [], [], [], []
+        estimates: list[FloatArray] = []
         for s in range(2):
             args = (
                 ft[s],
@@ -651,7 +703,9 @@ def _run_method(
             )
             hs = None if strikes is None else strikes[k][s]
             lab = None if labels is None else labels[k][s]
-            est = stream_side(adapters[s], *args, log, hs, lab)
+            stops = None if not interrupts else interrupts[k][s]
+            est = stream_side(adapters[s], *args, log, hs, lab, interrupts=stops)
+            estimates.append(est)
             pe, te = _score(trial, rec, est, s, start, profiles)
             phase_err.append(pe)
             torque_err.append(te)
@@ -673,10 +727,48 @@ def _run_method(
                 ret_phase if testing else None,
                 ret_torque if testing else None,
                 log.skipped,
+                _event_figures(cfg, trial, rec, estimates, strikes, k, profiles),
             )
         )
         clock_s += len(rec) / rec.rate_hz
     return run
+
+
+def _event_figures(
+    cfg: Config,
+    trial: TrialSpec,
+    rec: gait.GaitRecording,
+    estimates: list[FloatArray],
+    strikes: list[list[NDArray[np.int64]]] | None,
+    k: int,
+    profiles: TorqueProfiles,
+) -> list[SideFigures] | None:
+    """The loop's gate over a trial with events, on this method's estimates."""
+    windows = rec.meta.get("event_windows")
+    if not trial.events or not isinstance(windows, list):
+        return None
+    hs = rec.heel_strike
+    if strikes is not None:
+        hs = np.zeros((len(rec), 2), dtype=bool)
+        for s in range(2):
+            hs[strikes[k][s][strikes[k][s] < len(rec)], s] = True
+    est = np.stack(estimates, axis=1)
+    runs = run_gate(cfg.assist, rec.hip_deg, est, hs, rec.rate_hz)
+    task = trial.spec.task
+    return [
+        side_figures(
+            runs[s],
+            est[:, s],
+            rec.phase_pct[:, s],
+            windows,
+            profiles,
+            task,
+            rec.speed_mps,
+            rec.rate_hz,
+            s,
+        )  # fmt: skip
+        for s in range(2)
+    ]
 
 
 def _lstsq_labels(
@@ -704,7 +796,11 @@ def _run_lstsq_bound(
                 lab = None if case.labels is None else case.labels[k][s]
                 xs.append(case.feats[k][s][start:])
                 ys.append(_lstsq_labels(rec, s, lab)[start:])
-        heads.append(fit_head_lstsq(np.concatenate(xs), np.concatenate(ys)))
+        x, y = np.concatenate(xs), np.concatenate(ys)
+        labelled = np.isfinite(y)
+        if not labelled.all():  # a patient who stood has no phase there
+            x, y = x[labelled], y[labelled]
+        heads.append(fit_head_lstsq(x, y))
     runs = []
     for case in prepared.cases:
         run = MethodRun(method="head_lstsq_bound", subject=prepared.subject, case=case.forgetting)
@@ -768,6 +864,13 @@ class Study:
     heel_strikes: str = HeelStrikeSource.FORCE_PLATE.value
     #: ``[heel_strikes] contralateral_fusion``: kinematic labels fused with the other hip.
     contra_fusion: bool = False
+    #: ``[assist]``: the loop's gate, run over every simulated trial (walking state:
+    #: where the adaptation schedule is interrupted; on trials with events, the figures).
+    assist: AssistConfig = field(default_factory=AssistConfig)
+
+    def prepare(self, baseline: Baseline, subject: int) -> PreparedSubject:
+        """One subject's trials, simulated, with everything no method changes."""
+        return prepare_subject(self.protocol, baseline, subject, self.heel_strikes, self.assist)
 
 
 @dataclass(frozen=True)
@@ -837,7 +940,7 @@ def _work(job: tuple[int, tuple[MethodTask, ...]]) -> list[MethodResult]:
     subject, tasks = job
     w = _WORKER
     study: Study = w["study"]
-    prepared = prepare_subject(study.protocol, w["baseline"], subject, study.heel_strikes)
+    prepared = study.prepare(w["baseline"], subject)
     return [
         MethodResult(
             t,
@@ -894,6 +997,7 @@ def run_protocol(
         delay_ticks,
         heel_strikes,
         contra_fusion=cfg.heel_strikes.contralateral_fusion,
+        assist=cfg.assist,
     )
     tasks = [MethodTask(0, s, m) for s in subject_seeds(n_subjects, seed) for m in methods]
     results: Iterator[MethodResult]
@@ -1003,6 +1107,34 @@ def summarise(
             "rejected_updates": int(sum(r.rejected for r in runs)),
         }
     return out
+
+
+def summarise_event_figures(
+    outcomes: list[SubjectOutcome], methods: Sequence[str]
+) -> dict[str, Any] | None:
+    """The results.json ``events`` section: per method, the gate's figures over every
+    trial with events (controller/research/events.py), and the mean confidence in steady
+    walking by the trial's place in the protocol (how it rises as the head personalizes).
+    None for a protocol without events."""
+    out: dict[str, Any] = {}
+    for method in methods:
+        runs = [r for o in outcomes for r in o.runs if r.method == method]
+        figures = [f for r in runs for t in r.trials if t.events for f in t.events]
+        if not figures:
+            continue
+        n_trials = max(len(r.trials) for r in runs)
+        by_trial: list[float | None] = []
+        for i in range(n_trials):
+            conf = [
+                f.confidence
+                for r in runs
+                if i < len(r.trials) and r.trials[i].events
+                for f in r.trials[i].events or []
+                if f.confidence is not None
+            ]
+            by_trial.append(float(np.mean(conf)) if conf else None)
+        out[method] = summarise_events(figures, by_trial)
+    return out or None
 
 
 def _pair_order(name: str) -> int:

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from controller.core.config import ConfigError
+from controller.core.events import EventError, TrialEvent, parse_events
 from controller.sim import gait
 
 PAIR_NAMES = (
@@ -41,6 +42,10 @@ class TrialSpec:
     spec: TaskSpec
     duration_s: float  # adaptation part, after the stabilization
     stabilization_s: float
+
+    #: What the patient does in this trial (trial time; the protocol's ``[[events]]``
+    #: that fall inside it).
+    events: tuple[TrialEvent, ...] = ()
 
     @property
     def segment(self) -> gait.Segment:
@@ -85,17 +90,25 @@ class Protocol:
     variability: gait.Variability = gait.DEFAULT_VARIABILITY
     #: Zeroing at every donning (``[zeroing]``); off when the TOML has no such table.
     zeroing: Zeroing = Zeroing()
+    #: What the patient does within each trial, by trial time (``[[events]]``): each trial
+    #: gets the events that fall at least ``EVENT_MARGIN_S`` before its end.
+    events: tuple[TrialEvent, ...] = ()
+
+    def _trial(self, phase: str, task: TaskSpec, duration_s: float) -> TrialSpec:
+        stab = self.stabilization_s
+        end = stab + duration_s - EVENT_MARGIN_S
+        events = _complete(tuple(e for e in self.events if e.at_s < end))
+        return TrialSpec(phase, task, duration_s, stab, events)
 
     def case(self, forgetting_task: str) -> list[TrialSpec]:
         """The trials of one forgetting case, in order."""
-        stab = self.stabilization_s
         trials = [
-            TrialSpec("personalization", self.tasks[n], self.personalization_s, stab)
+            self._trial("personalization", self.tasks[n], self.personalization_s)
             for n in self.personalization
         ]
-        trials.append(TrialSpec("forgetting", self.tasks[forgetting_task], self.forgetting_s, stab))
+        trials.append(self._trial("forgetting", self.tasks[forgetting_task], self.forgetting_s))
         trials += [
-            TrialSpec("testing", self.tasks[n], self.testing_s, stab)
+            self._trial("testing", self.tasks[n], self.testing_s)
             for n in self.personalization
             if n != forgetting_task
         ]
@@ -104,6 +117,18 @@ class Protocol:
     def simulated_s(self) -> float:
         per_case = sum(t.duration_s + t.stabilization_s for t in self.case(self.forgetting[0]))
         return per_case * len(self.forgetting)
+
+
+#: An event this close to a trial's end is left out of it (nothing left to measure).
+EVENT_MARGIN_S = 2.0
+
+
+def _complete(events: tuple[TrialEvent, ...]) -> tuple[TrialEvent, ...]:
+    """A trial's events, without a stop whose walk fell outside it: the patient walks
+    on (a trial never ends standing, as a clinician stops the trial, not the patient)."""
+    if events and events[-1].kind == "stop":
+        return events[:-1]
+    return events
 
 
 def pair_name(forgetting: TaskSpec, testing: TaskSpec) -> str:
@@ -160,6 +185,25 @@ def _zeroing(table: Any) -> Zeroing:
         raise ConfigError(str(exc)) from None
 
 
+def _events(raw: Any, tasks: dict[str, TaskSpec]) -> tuple[TrialEvent, ...]:
+    """``[[events]]``, checked, with every speed inside every task's simulated range."""
+    try:
+        events = parse_events(raw)
+    except EventError as exc:
+        raise ConfigError(str(exc)) from None
+    for e in events:
+        if e.kind != "speed":
+            continue
+        for t in tasks.values():
+            lo, hi = gait.SPEED_LIMITS_MPS[t.task]
+            if not lo <= e.speed_mps <= hi:
+                raise ConfigError(
+                    f"events: speed {e.speed_mps:g} m/s at {e.at_s:g} s is outside {t.name}'s "
+                    f"range ({lo:g}-{hi:g} m/s); every trial takes the protocol's events"
+                )
+    return events
+
+
 def load_protocol(path_or_name: str, protocols_dir: Path) -> Protocol:
     path = Path(path_or_name)
     if not path.suffix:
@@ -197,6 +241,7 @@ def load_protocol(path_or_name: str, protocols_dir: Path) -> Protocol:
             forgetting=tuple(data["forgetting"]),
             variability=_variability(data.get("variability", {}), path),
             zeroing=_zeroing(data.get("zeroing", {})),
+            events=_events(data.get("events"), tasks),
         )
     except KeyError as exc:
         raise ConfigError(f"{path}: missing key {exc.args[0]!r}") from exc

@@ -48,8 +48,10 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.signal import lfilter
 
+from controller.core.events import TrialEvent
 from controller.core.tasks import TASK_NAMES
 from controller.sim import normative
+from controller.sim.events import apply_events, speed_segments
 
 Population = Literal["able-bodied", "hemiplegic"]
 POPULATIONS: tuple[str, ...] = ("able-bodied", "hemiplegic")
@@ -490,8 +492,13 @@ def simulate(
     rate_hz: float = RATE_HZ,
     variability: Variability = DEFAULT_VARIABILITY,
     donning_offset_deg: tuple[float, float] | None = None,
+    events: Sequence[TrialEvent] = (),
 ) -> GaitRecording:
     """Simulate ``subject`` walking through ``segments``; same arguments, same output.
+
+    ``events`` (trial time): the patient stops, walks on, trips or follows a new belt
+    speed (:mod:`controller.sim.events`, with the sources of each model). Without
+    events the recording is the steady walk, exactly as it always was.
 
     One call is one trial, i.e. one donning of the device (see :class:`Variability`).
     ``donning_offset_deg`` replaces the trial's drawn per-donning cuff offset (the draw
@@ -503,6 +510,18 @@ def simulate(
     """
     if not segments:
         raise ValueError("at least one segment is needed")
+    if events:
+        steady = simulate(
+            subject,
+            speed_segments(segments, events),
+            seed,
+            rate_hz,
+            variability,
+            donning_offset_deg,
+        )
+        standing = steady.meta["sensor_offset_deg"]
+        assert isinstance(standing, tuple)
+        return apply_events(steady, events, standing, seed)
     rng = np.random.default_rng([subject.seed, POPULATIONS.index(subject.population), seed])
     # Trial-level variability has its own stream, so switching it off leaves the rest
     # of the recording bit-identical.
