@@ -250,6 +250,8 @@ def _cmd_trial(args: argparse.Namespace) -> int:
     if args.device is not None and args.device != cfg.device:
         cfg = dataclasses.replace(cfg, device=args.device)
     incline = args.incline if args.incline is not None else _default_incline(args.task)
+    if args.events is not None:
+        cfg = _with_events(cfg, args.events, args.task)
     if cfg.device == "sim":
         from controller.sim import gait
 
@@ -270,6 +272,7 @@ def _cmd_trial(args: argparse.Namespace) -> int:
             # Left out: the configured [heel_strikes] source.
             heel_strikes=args.heel_strikes,
             assist=not args.transparent,
+            assist_gating=None if args.assist_gating is None else args.assist_gating == "on",
             note=args.note,
         )
     except TrialSpecError as exc:
@@ -293,6 +296,7 @@ def _cmd_trial(args: argparse.Namespace) -> int:
             "max_abs_torque_nm",
             "torque_limit_nm",
             "phase_vs_truth",
+            "assist",
             "fault",
             "interrupted",
         )
@@ -302,6 +306,42 @@ def _cmd_trial(args: argparse.Namespace) -> int:
     }
     print(json.dumps(brief))
     return 0 if summary["fault"] is None else 1
+
+
+def _events_of(path: str, task: str) -> tuple[Any, ...]:
+    """``--events FILE``: the ``[[events]]`` of a TOML file, each speed inside the task's
+    simulated range."""
+    from controller.core.events import EventError, load_events
+    from controller.sim.gait import SPEED_LIMITS_MPS
+
+    try:
+        events = load_events(path)
+    except EventError as exc:
+        raise UsageError(f"--events: {exc}") from None
+    lo, hi = SPEED_LIMITS_MPS[task]
+    for e in events:
+        if e.kind == "speed" and not lo <= e.speed_mps <= hi:
+            raise UsageError(
+                f"--events: speed {e.speed_mps:g} m/s at {e.at_s:g} s is outside {task}'s "
+                f"{lo:g}-{hi:g} m/s"
+            )
+    return events
+
+
+def _with_events(cfg: Any, path: str, task: str) -> Any:
+    """The config with the simulated patient's events from ``--events FILE``."""
+    import dataclasses
+
+    from controller.core.config import SimConfig, SimEventConfig
+
+    if cfg.device != "sim":
+        raise UsageError(
+            "--events acts on the simulated patient (device sim); a real patient does what "
+            "they do: the assistance follows them ([assist])"
+        )
+    events = _events_of(path, task)
+    sim = SimConfig(events=tuple(SimEventConfig(e.at_s, e.kind, e.speed_mps) for e in events))
+    return dataclasses.replace(cfg, sim=sim)
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
@@ -457,6 +497,7 @@ def _cmd_sim_device(args: argparse.Namespace) -> int:
             power_cycle_turns=args.power_cycle_turns,
             walk_between_trials=args.walk_between_trials,
             send_truth=False,  # a lab's bus carries no simulator truth
+            events=() if args.events is None else _events_of(args.events, args.task),
         )
     except ValueError as exc:
         raise UsageError(str(exc)) from None
@@ -669,6 +710,20 @@ def _add_trial(sub: _Subcommands) -> None:
         help="estimate and adapt, command no torque (check the estimate before assisting)",
     )
     p.add_argument("--note", default="", help="a free-text note kept in the recording")
+    p.add_argument(
+        "--events",
+        default=None,
+        metavar="FILE.toml",
+        help="what the simulated patient does, [[events]] with at_s, kind (stop, walk, trip, "
+        "speed) and speed_mps (device sim only)",
+    )
+    p.add_argument(
+        "--assist-gating",
+        choices=("on", "off"),
+        default=None,
+        help="assistance follows the patient: none while standing, less while unsure "
+        "(default: the config's [assist] enabled)",
+    )
     p.add_argument("--out", required=True, metavar="FILE.mcap")
     p.add_argument("--config", default=None, metavar="FILE.toml")
     p.set_defaults(handler=_cmd_trial)
@@ -794,6 +849,13 @@ def _add_sim_device(sub: _Subcommands) -> None:
         "--walk-between-trials",
         action="store_true",
         help="once walking, the patient walks on between trials (a treadmill kept running)",
+    )
+    p.add_argument(
+        "--events",
+        default=None,
+        metavar="FILE.toml",
+        help="what the patient does in each trial, by time since the motors were enabled: "
+        "[[events]] with at_s, kind (stop, walk, trip, speed) and speed_mps",
     )
     p.add_argument(
         "--config", default=None, metavar="FILE", help="motor and sensor ids, CAN channel name"

@@ -382,8 +382,49 @@ def markdown(results: dict[str, Any], command: str) -> str:
     lines += _md_latency(m, names)
     lines += _md_manifold(results["silhouette"])
     lines += _md_replay_distribution(results.get("replay_distribution") or {})
+    lines += _md_events(results.get("events"))
     lines += ["", "## Figures", ""] + [f"![{p}]({p})" for p in results.get("figures", [])]
     return "\n".join(lines) + "\n"
+
+
+#: The rows of the events table: results.json key, what it is, its unit.
+EVENT_ROWS = (
+    ("torque_standing_rms_nm", "torque while standing, RMS (0.5 s after the last step on)", "N·m"),
+    ("torque_standing_rms_nm_ungated", "the same without gating", "N·m"),
+    ("torque_standing_peak_nm", "torque while standing, peak", "N·m"),
+    ("torque_standing_peak_nm_ungated", "the same without gating", "N·m"),
+    ("wrong_direction_impulse_ratio", "wrong-direction impulse in trips, gated / ungated", ""),
+    ("steady_impulse_ratio", "assistance delivered in steady walking, gated / ungated", ""),
+    ("detection_f1", "detection F1 of stops and trips (event level)", ""),
+    ("false_holds_per_10min", "false holds per 10 min of steady walking", ""),
+    ("disengage_s", "last step to torque off, mean", "s"),
+    ("disengage_s_max", "last step to torque off, worst", "s"),
+    ("reengage_s", "walking resumed to full assistance, mean", "s"),
+)
+
+
+def _md_events(events: dict[str, Any] | None) -> list[str]:
+    """Patients who stop, trip and change speed: the gate's figures per method."""
+    if not events:
+        return []
+    names = list(events)
+    lines = [
+        "",
+        "## Patients who stop, trip and change speed",
+        "",
+        "The loop's assist gate (controller/control/assist.py) over every trial with events, "
+        "on each method's estimates (controller/research/events.py).",
+        "",
+        "| | " + " | ".join(names) + " |",
+        "| --- |" + " --- |" * len(names),
+    ]
+    for key, label, unit in EVENT_ROWS:
+        cells = []
+        for n in names:
+            v = events[n].get(key)
+            cells.append("–" if v is None else f"{v:.3f}{' ' + unit if unit else ''}")
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def _md_header(results: dict[str, Any], command: str) -> list[str]:

@@ -242,6 +242,12 @@ class Supervisor:
     def estop(self) -> int | None:
         return self.runtime.estop()
 
+    def set_speed(self, speed_mps: float) -> int:
+        return self.runtime.set_speed(speed_mps)
+
+    def patient(self, kind: str) -> bool:
+        return self.runtime.patient(kind)
+
     def clear_estop(self) -> None:
         self.runtime.clear_estop()
 

@@ -26,6 +26,7 @@ from controller.control.safety import torque_limit_nm
 from controller.core.messages import TrialState
 from controller.core.spec import TrialSpec, TrialSpecError
 from controller.core.tables import HeelStrikeSource
+from controller.core.tasks import Task
 
 __all__ = ["Clinic", "DatabaseUnavailable", "InsufficientStorage", "RuntimeUnavailable"]
 
@@ -262,6 +263,57 @@ class Clinic(Visits):
             raise crud.Conflict(str(exc), field="trial") from None
         # Who asked; the outcome itself is stored by the runtime's callback (the server's).
         self._audit_aside("stop_request", trial_id)
+
+    def set_speed(self, trial_id: int, speed_mps: float) -> dict[str, Any]:
+        """Change the speed the running trial's assistance scales with (the belt was set
+        to it), within the clinic's limits for the trial's task, never clamped; audited.
+        The trial's row keeps the speed it started at; the recording and the summary keep
+        every change with its time."""
+        with self.sessions() as db:
+            trial: Trial = crud.get_trial(db=db, trial_id=trial_id)
+            if trial.state != TrialState.RUNNING or self.supervisor.running_trial != trial_id:
+                raise crud.Conflict(
+                    f"trial {trial_id} is not running ({trial.state}); the speed of a running "
+                    "trial can be changed",
+                    field="trial",
+                )
+            spec = TrialSpec(Task(trial.task), speed_mps, trial.incline_deg)
+        try:
+            spec.check(self.supervisor.cfg.clinic)
+        except TrialSpecError as exc:
+            raise crud.InvalidInput(
+                exc.sentence.replace("nothing was started", "the speed was not changed"),
+                field=exc.field,
+            ) from None
+        try:
+            self.supervisor.set_speed(spec.speed_mps)
+        except NotRunning as exc:
+            raise crud.Conflict(str(exc), field="trial") from None
+        with self.sessions() as db:
+            crud.audit(
+                db=db,
+                action="speed_change",
+                trial_id=trial_id,
+                detail={"trial": trial_id, "speed_mps": spec.speed_mps},
+            )
+            db.commit()
+        return {"trial": trial_id, "speed_mps": spec.speed_mps}
+
+    def sim_patient(self, action: str) -> dict[str, Any]:
+        """Simulation only: make the simulated patient of the running trial stop, walk on
+        or trip now (a demonstration, a test); audited."""
+        if self.supervisor.cfg.device != "sim":
+            raise crud.Conflict(
+                'the patient is real (device = "can"); this acts on the simulated patient only',
+                field="action",
+            )
+        trial_id = self.supervisor.running_trial
+        if trial_id is None or not self.supervisor.patient(action):
+            raise crud.Conflict("no trial is running on the simulated exoskeleton", field="trial")
+        with self.sessions() as db:
+            crud.audit(db=db, action="sim_patient", trial_id=trial_id, detail={"action": action})
+            db.commit()
+        return {"trial": trial_id, "action": action}
 
     def estop(self) -> int | None:
         """Zero torque now and latch; the trial (if any) ends ``aborted``. Returns its id.

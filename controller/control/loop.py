@@ -254,7 +254,11 @@ class ControlLoop:
         self.tick = 0
         # Assistance that follows the patient (controller/control/assist.py).
         gated = spec.trial.gated(cfg.assist.enabled)
-        self.gate = AssistGate(dataclasses.replace(cfg.assist, enabled=gated), self.rate_hz)
+        self.gate = AssistGate(
+            dataclasses.replace(cfg.assist, enabled=gated),
+            self.rate_hz,
+            zeroed=spec.zero_offsets_deg != (0.0, 0.0),
+        )
         self._walking = [False, False]
         self._scale = (1.0, 1.0)
         #: Shared with the runtime (a ``multiprocessing`` double): the belt speed the

@@ -135,6 +135,7 @@ def serve_controller(
     estop: Flag,
     parent_pid: int,
     tick_clock: Any | None = None,
+    speed: Any | None = None,
 ) -> None:
     t0 = time.monotonic()
     models = load_estimators(cfg)
@@ -177,6 +178,7 @@ def serve_controller(
                 parent_pid,
                 tick_clock,
                 keeper=keeper,
+                speed=speed,
             )
             summary["loop"]["scheduling"] = scheduling_now(scheduling)
             summary["start"]["scheduling"] = scheduling.line()
@@ -210,6 +212,7 @@ def run_plan(
     tick_clock: Any | None = None,
     *,
     keeper: BusKeeper | None = None,
+    speed: Any | None = None,
 ) -> TrialSummary:
     """One trial on this process's warm models; the summary. ``keeper``: the bus kept
     between trials (None: open and close the bus for this trial)."""
@@ -256,6 +259,7 @@ def run_plan(
             events=events,
             parent_pid=parent_pid,
             tick_clock=tick_clock,
+            speed=speed,
         )
         summary, stats, sealed = _run_loop(
             cfg, loop, exo, recorder, stop, estop, keeper, timing, t_begin, after_stop
@@ -309,6 +313,7 @@ def _build_loop(
     events: SendQueue,
     parent_pid: int | None,
     tick_clock: Any | None,
+    speed: Any | None = None,
 ) -> ControlLoop:
     """The trial's 100 Hz loop on ``exo``: its heel-strike detectors, its spec, the
     adaptation queues when it adapts, and the plan's initial heads."""
@@ -344,6 +349,7 @@ def _build_loop(
         parent_pid=parent_pid,
         on_first_tick=first_tick,
         tick_clock=tick_clock,
+        speed=speed,
     )
     if plan.initial_heads:
         for est, (w, b) in zip(loop.estimators, plan.initial_heads, strict=True):

@@ -256,6 +256,7 @@ def _controller_main(
     parent_pid: int,
     beat: Any,
     tick: Any,
+    speed: Any = None,
 ) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the runtime decides when we stop
     from controller.runtime.controller_process import (
@@ -269,7 +270,17 @@ def _controller_main(
     threading.stack_size(THREAD_STACK_BYTES)
     start_heartbeat(beat)
     serve_controller(
-        cfg, commands, events, jobs, results, telemetry, stop, estop, parent_pid, tick_clock=tick
+        cfg,
+        commands,
+        events,
+        jobs,
+        results,
+        telemetry,
+        stop,
+        estop,
+        parent_pid,
+        tick_clock=tick,
+        speed=speed,
     )
 
 
@@ -345,6 +356,9 @@ class Runtime:
         # Created once, shared by every warm controller process this runtime starts.
         self._estop = SharedFlag(ctx_)
         self._stop = SharedFlag(ctx_)
+        #: The belt speed the running trial's profile scales with (set at each start; a
+        #: clinician may change it mid-trial, :meth:`set_speed`).
+        self._speed = ctx_.RawValue("d", 0.0)
         # The controller's adaptation queues: new with each controller process; the
         # relay threads forward them to whichever adaptation process is current.
         self._relay = AdaptationRelay(ctx_, self._closing, self._on_snapshot)
@@ -451,6 +465,7 @@ class Runtime:
                 os.getpid(),
                 beat.value,
                 tick,
+                self._speed,
             ),
             "hipexo-controller",
         ).start()
@@ -596,6 +611,7 @@ class Runtime:
                 raise StartFailed(str(exc)) from None
             trial.prepare_ms = round((time.monotonic() - t_prep) * 1e3, 1)
             self._stop.clear()
+            self._speed.value = plan.spec.speed_mps
             _drain(self._relay.results)
             try:
                 self._commands.put(
@@ -608,6 +624,7 @@ class Runtime:
             while not trial.ended.wait(0.01):
                 if trial.started_at is not None:
                     assert trial.first_tick_ms is not None
+                    self._belt_changes(trial)
                     return TrialStarted(plan.trial_id, trial.first_tick_ms)
                 if time.monotonic() > deadline:
                     self._stop.set()
@@ -702,6 +719,48 @@ class Runtime:
                 return None  # nothing runs (or its end was recorded just before)
             trial.ending = "estop"
             return trial.plan.trial_id
+
+    def _belt_changes(self, trial: _Trial) -> None:
+        """Simulation: the ``speed`` events of ``[sim] events`` are the clinician changing
+        the belt speed, and hipexo's with it, at their trial times (a timer each; a
+        trial that ended meanwhile is left alone)."""
+        if self.cfg.device != "sim":
+            return
+        for e in self.cfg.sim.trial_events():
+            if e.kind != "speed":
+                continue
+
+            def change(speed: float = e.speed_mps) -> None:
+                if self._phases.trial is trial and trial.ending is None:
+                    with contextlib.suppress(RuntimeError_):
+                        self.set_speed(speed)
+
+            timer = threading.Timer(e.at_s, change)
+            timer.daemon = True
+            timer.start()
+
+    def set_speed(self, speed_mps: float) -> int:
+        """The running trial's profile scales with ``speed_mps`` from its next tick (the
+        caller checked it against the clinic's limits); in simulation the patient walks at
+        it too. The trial's id; :class:`NotRunning` when no trial runs."""
+        trial = self._phases.trial
+        if trial is None or trial.started_at is None or trial.ending is not None:
+            raise NotRunning("no trial is running")
+        self._speed.value = float(speed_mps)
+        patient = getattr(self.device, "patient", None)
+        if patient is not None:
+            patient("speed", float(speed_mps))
+        return trial.plan.trial_id
+
+    def patient(self, kind: str) -> bool:
+        """Simulation only: make the patient of the running trial stop, walk on or trip
+        now (:meth:`controller.sim.link.SimLink.patient`); False where the device is not
+        simulated or no trial runs."""
+        act = getattr(self.device, "patient", None)
+        trial = self._phases.trial
+        if act is None or trial is None or trial.started_at is None:
+            return False
+        return bool(act(kind))
 
     def clear_estop(self) -> None:
         """Release the latch; refused while a trial is still ending."""

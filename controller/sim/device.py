@@ -72,6 +72,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from controller.control.gait_events import FootswitchModel
+from controller.core.events import EventKind, TrialEvent, check_sequence
 from controller.core.tables import HeelStrikeSource
 from controller.hardware.ak80_9 import DEFAULT_HOST_ID, SpecialCommand
 from controller.hardware.motor import MAX_MOTOR_ID
@@ -98,9 +99,11 @@ from controller.hardware.sensors import (
     parse_sensor_frame,
 )
 from controller.runtime.workers import NotReady, WorkerProcess, end_process, parent_alive
+from controller.sim.events import SWAY_SD_DEG, SWAY_TAU_S, TERMINATION_STEPS, perturb_swing
 from controller.sim.gait import (
     DEFAULT_VARIABILITY,
     POPULATIONS,
+    SPEED_LIMITS_MPS,
     TASKS,
     ZERO_RESIDUAL_SD_DEG,
     GaitRecording,
@@ -255,6 +258,9 @@ class DeviceSpec:
     #: standing posture's residual come from it, so a zeroing device and the trial
     #: device after it share them; None keeps the per-trial draw of ``simulate``.
     donning: int | None = None
+    #: What the patient does in each walking bout (a trial), by time since the motors
+    #: were enabled (controller/core/events.py): stop, walk, trip, speed.
+    events: tuple[TrialEvent, ...] = ()
 
     def __post_init__(self) -> None:
         if self.population not in POPULATIONS:
@@ -290,6 +296,14 @@ class DeviceSpec:
             raise ValueError(f"chunk_s must be at least 10 s, got {self.chunk_s}")
         if set(sensor_ids) & {*motor_ids, DEFAULT_HOST_ID}:
             raise ValueError(f"sensor ids {sensor_ids} collide with the motor or host id")
+        check_sequence(self.events, "DeviceSpec.events")
+        lo, hi = SPEED_LIMITS_MPS[self.task]
+        for e in self.events:
+            if e.kind == EventKind.SPEED and not lo <= e.speed_mps <= hi:
+                raise ValueError(
+                    f"speed event {e.speed_mps:g} m/s at {e.at_s:g} s is outside "
+                    f"{self.task}'s {lo:g}-{hi:g} m/s"
+                )
 
     def footswitch(self) -> FootswitchModel:
         """This device's heel switches (the evaluation's model, these settings)."""
@@ -697,10 +711,24 @@ class _ContinuousDevice(_Device):
     and stopping blend between standing and walking over ``WALK_RAMP_S``.
     """
 
-    def __init__(self, spec: DeviceSpec) -> None:
+    def __init__(self, spec: DeviceSpec, commands: Any | None = None) -> None:
         self.chunk_index = 0
         self.samples_total = 0
         self.spec = spec
+        #: The belt speed the patient walks at (a ``speed`` event changes it).
+        self.speed_mps = spec.speed_mps
+        #: Live patient actions (``(kind, speed_mps)``, e.g. from ``POST /api/sim/patient``),
+        #: read with ``get_nowait`` once a tick; None: only the spec's events.
+        self.commands = commands
+        self.bout_start = 0
+        self._pending: list[TrialEvent] = []
+        self.term_start = self.term_end = 0
+        self._speed_switch = False
+        self.patient_actions: list[dict[str, Any]] = []
+        self._sway_a = math.exp(-(1.0 / spec.rate_hz) / SWAY_TAU_S)
+        self._sway_step = SWAY_SD_DEG * math.sqrt(1.0 - self._sway_a**2)
+        self._sway_rng = np.random.default_rng([spec.subject_seed, spec.seed, 0x5A7])
+        self._sway_deg = [0.0, 0.0]
         super().__init__(spec, self._chunk(0))
         self.state = "standing"
         self.join_offset = np.zeros(2)
@@ -712,11 +740,12 @@ class _ContinuousDevice(_Device):
         self.power_cycles = 0
         self.rest_rad = [standing_rad(spec, side) for side in (0, 1)]
         self._prepared: tuple[int, GaitRecording] | None = None
+        self._prepared_speed = spec.speed_mps
         self._prepare(1)
 
     def _chunk(self, index: int) -> GaitRecording:
         spec = self.spec
-        segment = Segment(spec.task, spec.speed_mps, spec.chunk_s, incline_deg=spec.incline_deg)
+        segment = Segment(spec.task, self.speed_mps, spec.chunk_s, incline_deg=spec.incline_deg)
         subject = make_subject(spec.population, spec.subject_seed)
         rec = simulate(
             subject,
@@ -743,8 +772,11 @@ class _ContinuousDevice(_Device):
     def _prepare(self, index: int) -> None:
         """Simulate chunk ``index`` on a thread, ahead of when it is needed."""
 
+        speed = self.speed_mps
+
         def run() -> None:
             self._prepared = (index, self._chunk(index))
+            self._prepared_speed = speed
 
         self._prepared = None
         self._preparer = threading.Thread(target=run, name="sim-chunk", daemon=True)
@@ -813,17 +845,22 @@ class _ContinuousDevice(_Device):
                 power_cycle.clear()
                 self._power_cycle(events)
             enabled = all(motor.in_motor_mode for motor in self.motors)
+            bout = ("walking", "terminating", "paused")
             if self.state == "standing" and enabled:
-                self.state, self.ramp_k, self.bouts = "walking", 0, self.bouts + 1
-                self.ramp_from = np.array([m.joint_position_rad for m in self.motors])
-                self._next_chunk()
+                self.bout_start, self._pending = self.samples_total, list(self.spec.events)
+                self._start_walking()
+                self.bouts += 1
                 events.put({"kind": "walking", "bout": self.bouts, "sample": self.samples_total})
-            elif self.state == "walking" and not enabled and not self.spec.walk_between_trials:
+            elif self.state in bout and not enabled and not self.spec.walk_between_trials:
                 self.state, self.ramp_k = "stopping", 0
                 self.ramp_from = np.array([m.joint_position_rad for m in self.motors])
                 events.put({"kind": "standing", "sample": self.samples_total})
+            if self.state in bout:
+                self._patient(events)
             if self.state == "walking":
                 self._walk_tick(ramp_n)
+            elif self.state == "terminating":
+                self._terminate_tick(events)
             elif self.state == "stopping":
                 w = _smoothstep(self.ramp_k / ramp_n)
                 self.ramp_k += 1
@@ -836,7 +873,9 @@ class _ContinuousDevice(_Device):
             else:
                 for motor in self.motors:
                     motor.step_load(period_s)
-            if self.state != "walking" and self.spec.send_truth:
+                if self.state == "paused":
+                    self._sway()
+            if self.state not in ("walking", "terminating") and self.spec.send_truth:
                 sample = self.samples_total.to_bytes(4, "little")
                 self._send_sensor(self.spec.truth_id, sample + unknown)
             self.samples_total += 1
@@ -855,9 +894,104 @@ class _ContinuousDevice(_Device):
                 break
         return "shutdown"
 
+    # -- what the patient does (controller/core/events.py, modelled as in controller/sim/events.py)
+
+    def _start_walking(self) -> None:
+        """Walk from where the hips are: a new chunk, blended in over ``WALK_RAMP_S``."""
+        self.state, self.ramp_k = "walking", 0
+        self.ramp_from = np.array([m.joint_position_rad for m in self.motors])
+        self._next_chunk()
+
+    def _patient(self, events: EventSink) -> None:
+        """The spec's events that are due (by time since the motors were enabled) and the
+        live actions asked for."""
+        t_s = (self.samples_total - self.bout_start) / self.spec.rate_hz
+        while self._pending and self._pending[0].at_s <= t_s:
+            e = self._pending.pop(0)
+            self._act(e.kind, e.speed_mps, events)
+        if self.commands is None:
+            return
+        try:
+            kind, speed = self.commands.get_nowait()
+        except Exception:  # queue.Empty, or a queue closed with its owner
+            return
+        self._act(str(kind), float(speed), events)
+
+    def _act(self, kind: str, speed: float, events: EventSink) -> None:
+        done = False
+        if kind == EventKind.STOP and self.state == "walking":
+            # Termination over two steps: to the second heel strike from now.
+            k, hs = self.walk_k, self.heel_strikes
+            steps = np.flatnonzero(hs[k + 1 :].any(axis=1))
+            n_term = round(1.5 * self.spec.rate_hz)
+            end = k + 1 + int(steps[TERMINATION_STEPS - 1]) if len(steps) >= 2 else k + n_term
+            self.term_start, self.term_end = k, min(end, len(self.recording) - 1)
+            self.state, done = "terminating", True
+        elif kind == EventKind.WALK and self.state == "paused":
+            self._start_walking()
+            done = True
+        elif kind == EventKind.TRIP and self.state == "walking":
+            if perturb_swing(self.recording, self.walk_k) is not None:
+                self._load_recording(
+                    self.recording,
+                    seed=self.spec.seed + self.chunk_index,
+                    first_sample=self.first_sample,
+                )
+                done = True
+        elif kind == EventKind.SPEED and speed > 0 and speed != self.speed_mps:
+            lo, hi = SPEED_LIMITS_MPS[self.spec.task]
+            if lo <= speed <= hi:
+                self.speed_mps, self._speed_switch, done = speed, True, True
+        record = {"kind": "patient", "action": kind, "done": done, "sample": self.samples_total}
+        if kind == EventKind.SPEED:
+            record["speed_mps"] = speed
+        self.patient_actions.append(record)
+        events.put(record)
+
+    def _sway(self) -> None:
+        """Quiet-stance sway of the paused patient (controller/sim/events.py: SWAY_SD_DEG,
+        SWAY_TAU_S), added to each leg's state: a standing patient's hips are never still
+        to the bit (and a frozen encoder is told by that)."""
+        a = self._sway_a
+        for side, motor in enumerate(self.motors):
+            new = a * self._sway_deg[side] + self._sway_rng.normal(0.0, self._sway_step)
+            delta = math.radians(new - self._sway_deg[side])
+            self._sway_deg[side] = new
+            motor.set_joint_state(motor.joint_position_rad + delta, motor.joint_velocity_rad_s)
+
+    def _terminate_tick(self, events: EventSink) -> None:
+        """One tick of gait termination: the walk blends into standing by the last step."""
+        k = self.walk_k
+        span = max(self.term_end - self.term_start, 1)
+        w = _smoothstep((k - self.term_start) / span)
+        join_n = max(1, round(JOIN_BLEND_S * self.spec.rate_hz))
+        join = max(0.0, 1.0 - self.join_k / join_n)
+        self.join_k += 1
+        for side, motor in enumerate(self.motors):
+            walk = float(self.positions_rad[k, side] + join * self.join_offset[side])
+            pos = walk + w * (self.rest_rad[side] - walk)
+            motor.set_joint_state(pos, (1.0 - w) * float(self.velocities_rad_s[k, side]))
+        self._send_foot_frames(k)
+        if self.spec.send_truth:
+            self._send_sensor(self.spec.truth_id, self._truth_payload(k))
+        self.walk_k += 1
+        if k >= self.term_end or self.walk_k >= len(self.recording):
+            self.state = "paused"  # standing, motors enabled: the legs hang on them
+            events.put({"kind": "paused", "sample": self.samples_total})
+
     def _walk_tick(self, ramp_n: int) -> None:
         if self.walk_k >= len(self.recording):
             self._next_chunk()
+        elif self._speed_switch and self.heel_strikes[self.walk_k, 0]:
+            # A new belt speed: walk on at it from this left heel strike, once the
+            # chunk at that speed is ready (the stream never waits for one).
+            if self._preparer.is_alive():
+                pass
+            elif self._prepared_speed != self.speed_mps:
+                self._prepare(self.chunk_index + 1)
+            else:
+                self._speed_switch = False
+                self._next_chunk()
         k = self.walk_k
         w = _smoothstep(self.ramp_k / ramp_n)
         self.ramp_k += 1
@@ -897,6 +1031,7 @@ def serve_forever(
     ready: EventSink | None = None,
     events: EventSink | None = None,
     power_cycle: PowerCycleFlag | None = None,
+    commands: Any | None = None,
 ) -> dict[str, Any]:
     """Serve the simulated exoskeleton on ``spec.host:spec.port`` until ``shutdown``.
 
@@ -914,7 +1049,7 @@ def serve_forever(
     # walking chunk being simulated) yields the interpreter every 1 ms, not every 5 ms,
     # so a reply never waits long behind it.
     sys.setswitchinterval(0.001)
-    device = _ContinuousDevice(spec)
+    device = _ContinuousDevice(spec, commands)
     device.start()
     try:
         if ready is not None:
@@ -925,6 +1060,7 @@ def serve_forever(
     summary = device.summary(reason)
     summary["walking_bouts"] = device.bouts
     summary["power_cycles"] = device.power_cycles
+    summary["patient_actions"] = device.patient_actions[-50:]
     return summary
 
 

@@ -274,6 +274,12 @@ def _stop(
     )
 
 
+def perturb_swing(rec: GaitRecording, k: int) -> EventWindow | None:
+    """A trip at sample ``k`` of ``rec``, performed in place on its arrays (the simulated
+    exoskeleton's live trip); the window, or None if no side swings soon enough."""
+    return _trip(rec, rec.hip_deg, rec.phase_pct, rec.heel_strike, k)
+
+
 def _trip(
     rec: GaitRecording,
     hip: FloatArray,

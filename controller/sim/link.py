@@ -43,6 +43,7 @@ def _warm_main(
     shutdown: Any,
     parent_pid: int,
     rt: tuple[str, int] | None = None,
+    commands: Any | None = None,
 ) -> None:
     """Wait (imports paid) for the trial's spec, then be the device until shutdown.
 
@@ -66,7 +67,7 @@ def _warm_main(
         if spec is None:
             return
         try:
-            summary = serve_forever(spec, shutdown, ready, events)
+            summary = serve_forever(spec, shutdown, ready, events, commands=commands)
         except Exception as exc:
             ready.put({"kind": "error", "error": f"{type(exc).__name__}: {exc}"})
             return
@@ -82,6 +83,8 @@ class _Warm:
     ready: Any
     events: Any
     shutdown: Any
+    #: Live patient actions for the device (``(kind, speed_mps)``).
+    commands: Any
 
 
 class SimLink:
@@ -100,10 +103,11 @@ class SimLink:
     def _spawn(self) -> _Warm:
         ctx = self.ctx
         specs, ready, events, shutdown = ctx.Queue(maxsize=1), ctx.Queue(), ctx.Queue(), ctx.Event()
+        commands = ctx.Queue(maxsize=8)
         rt = (self.cfg.control.rt_policy, self.cfg.control.rt_priority)
-        args = (specs, ready, events, shutdown, os.getpid(), rt)
+        args = (specs, ready, events, shutdown, os.getpid(), rt, commands)
         process = WorkerProcess(ctx, _warm_main, args, "hipexo-sim-device").start()
-        return _Warm(process, specs, ready, events, shutdown)
+        return _Warm(process, specs, ready, events, shutdown, commands)
 
     def open(self) -> None:
         """Keep SPARES processes waiting (two: one trial right after another still finds
@@ -130,6 +134,9 @@ class SimLink:
             incline_deg=plan.spec.incline_deg,
             donning=plan.donning,
             motor_limits=self.cfg.motors.limits(),
+            # The belt's speed changes are the runtime's (it changes the assistance's
+            # speed with the belt and tells the device): the device does the rest.
+            events=tuple(e for e in self.cfg.sim.trial_events() if e.kind != "speed"),
         )
         with self._lock:
             alive = [w for w in self._spares if w.process.is_alive()]
@@ -153,6 +160,19 @@ class SimLink:
             "socketcand", spec.channel, options={"host": spec.host, "port": int(msg["port"])}
         )
         return Connection(bus, has_truth=True)
+
+    def patient(self, kind: str, speed_mps: float = 0.0) -> bool:
+        """Make the simulated patient of the running trial stop, walk on, trip, or walk at
+        a new belt speed, now (never waits); False if no trial's device runs."""
+        with self._events_lock:
+            warm = self._active
+        if warm is None:
+            return False
+        try:
+            warm.commands.put_nowait((kind, float(speed_mps)))
+        except Exception:  # queue.Full, or closed with its process
+            return False
+        return True
 
     def watchdog_trips(self) -> list[dict[str, Any]]:
         """The active device's motor watchdog trips so far (never waits)."""

@@ -204,6 +204,11 @@ class SimulatedAK80:
             self._joint_velocity_rad_s = velocity_rad_s
 
     @property
+    def joint_velocity_rad_s(self) -> float:
+        with self._lock:
+            return self._joint_velocity_rad_s
+
+    @property
     def joint_position_rad(self) -> float:
         """The joint's true angle (motor frame, before zero offset and encoder sign)."""
         with self._lock:

@@ -84,6 +84,30 @@ class DirectionCheck(BaseModel):
     duration_s: float = Field(default=0.4, gt=0.0, le=0.5)
 
 
+class SpeedChange(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
+    speed_mps: float = Field(
+        gt=0.0, le=3.0, description="the belt's new speed; within the clinic's limits for the task"
+    )
+
+
+class SpeedAnswer(BaseModel):
+    trial: int
+    speed_mps: float
+
+
+class SimPatient(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
+    action: Literal["stop", "walk", "trip"] = Field(
+        description="the simulated patient stops (gait termination), walks on, or trips, now"
+    )
+
+
+class SimPatientAnswer(BaseModel):
+    trial: int
+    action: str
+
+
 class EStopAnswer(BaseModel):
     detail: str
     trial: int | None = None
@@ -143,6 +167,27 @@ def make_router(clinic: ClinicConfig) -> APIRouter:
             if pub.not_stored is None:
                 pub = pub.model_copy(update={"not_stored": not_stored or "not stored yet"})
         return pub
+
+    @router.post(
+        "/trials/{trial_id}/speed",
+        response_model=SpeedAnswer,
+        responses=responses(*BODY_ERRORS, 404, 409),
+    )
+    def set_speed(trial_id: int, body: SpeedChange, state: StateDep) -> SpeedAnswer:
+        """The belt speed changed: the running trial's assistance scales with the new speed
+        from its next tick (within the clinic's limits for its task; 422 names the limit,
+        nothing changed). Recorded (``/trial/speed``), in the summary and the audit log."""
+        return SpeedAnswer(**state.clinic.set_speed(trial_id, body.speed_mps))
+
+    @router.post(
+        "/sim/patient",
+        response_model=SimPatientAnswer,
+        responses=responses(*BODY_ERRORS, 409),
+    )
+    def sim_patient(body: SimPatient, state: StateDep) -> SimPatientAnswer:
+        """Simulation only (``device = "sim"``): the simulated patient of the running trial
+        stops, walks on or trips now. 409 on a real exoskeleton or with no trial running."""
+        return SimPatientAnswer(**state.clinic.sim_patient(body.action))
 
     @router.post("/estop", response_model=EStopAnswer, responses=responses(401))
     def estop(state: StateDep) -> EStopAnswer:
