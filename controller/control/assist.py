@@ -24,8 +24,9 @@ here uses only what the loop has each tick, without torch and without a second m
   offset from its labels: a biased estimate is not an unsure one); an estimate that
   disagrees by more than ``disagree_pct`` has lost the gait. (2) The *template*: the hip
   angle the patient's recent confident strides had at the same estimated phase; a hip more than
-  ``residual_deg`` from it is a movement the estimate does not describe (a trip's
-  elevated swing). Both use the patient's own gait, so as the head personalizes (visit
+  ``residual_deg`` from every angle the template takes within a few percent of that
+  phase is a movement the estimate does not describe (a trip's elevated swing). Both
+  use the patient's own gait, so as the head personalizes (visit
   by visit) its estimates agree better and the confidence rises.
 - **Confident strides**: at each heel strike the stride just ended is scored against
   its own backward labels (the labels adaptation uses); a stride whose estimate, less
@@ -61,6 +62,10 @@ TEMPLATE_MIN_STRIDES = 2
 TEMPLATE_WEIGHT = 0.3
 #: An unsure reading must last this many ticks to count (one noisy tick is not a trip).
 UNSURE_TICKS = 4
+#: The template's tolerance in phase: a hip angle the template takes within this many
+#: bins (2 % of the cycle each) of the estimated phase is familiar - an estimate a few
+#: percent off, where the hip moves fast, is not a movement the estimate misses.
+TEMPLATE_REACH_BINS = 3
 
 
 class AssistState(StrEnum):
@@ -112,7 +117,10 @@ class AssistGate:
         self._est = [[math.nan] * (self.max_stride + 1) for _ in range(2)]
         self._hip = [[math.nan] * (self.max_stride + 1) for _ in range(2)]
         self._template = np.zeros((2, TEMPLATE_BINS))
-        self._template_list = [[0.0] * TEMPLATE_BINS for _ in range(2)]
+        #: Per side and bin: the lowest and highest hip angle of the template within
+        #: TEMPLATE_REACH_BINS of the bin.
+        self._low = [[0.0] * TEMPLATE_BINS for _ in range(2)]
+        self._high = [[0.0] * TEMPLATE_BINS for _ in range(2)]
         self._stride = [0.0, 0.0]
         #: The estimate's mean offset from the labels over the recent confident strides:
         #: the clock is compared with the estimate less this bias (a biased estimate is
@@ -120,6 +128,8 @@ class AssistGate:
         self._bias = [0.0, 0.0]
         self.still = False
         self.tick = -1
+        self._prev_phase = [math.nan, math.nan]
+        self._head_changed = [False, False]
 
     # --- one tick ---------------------------------------------------------------------
     def update(
@@ -141,6 +151,25 @@ class AssistGate:
                  self._side(1, hip_deg[1], phase_pct[1], steps[1]))  # fmt: skip
         return scale, steps
 
+    def head_changed(self, side: int) -> None:
+        """A new head came into force on ``side`` (an online update): the estimate may
+        step. At the next tick the gate moves what it learned of the estimate (its
+        offset from the clock, the template's phase axis) by that step, so a better
+        head is not mistaken for a lost one."""
+        self._head_changed[side] = True
+
+    def _follow_head(self, s: int, phase: float) -> None:
+        self._head_changed[s] = False
+        prev, stride = self._prev_phase[s], self._stride[s]
+        if not (math.isfinite(prev) and math.isfinite(phase) and stride > 0):
+            return
+        step = (phase - prev - 100.0 / stride + 50.0) % 100.0 - 50.0
+        self._bias[s] += step
+        shift = round(step / 100.0 * TEMPLATE_BINS)
+        if shift:
+            self._template[s] = np.roll(self._template[s], shift)
+            self._envelope(s)
+
     def _still(self) -> bool:
         """Both hips still: each one's range over the window below ``still_range_deg``
         and, zeroed, its mean within ``still_posture_deg`` of the standing zero. (Walking
@@ -159,6 +188,9 @@ class AssistGate:
 
     def _side(self, s: int, hip: float, phase: float, step: bool) -> float:
         g, cfg = self.sides[s], self.cfg
+        if self._head_changed[s]:
+            self._follow_head(s, phase)
+        self._prev_phase[s] = phase
         if step:
             self._end_stride(s)
         offset = -1 if g.last_hs is None else self.tick - g.last_hs
@@ -211,8 +243,9 @@ class AssistGate:
         if offset > 1.3 * stride:  # a step is overdue: the clock cannot vouch for it
             c = min(c, _ramp(100.0 * offset / stride - 100.0, cfg.disagree_pct))
         if g.template_strides >= TEMPLATE_MIN_STRIDES:
-            expected = self._template_list[s][int(phase / 100.0 * TEMPLATE_BINS) % TEMPLATE_BINS]
-            c = min(c, _ramp(abs(hip - expected), cfg.residual_deg))
+            b = int(phase / 100.0 * TEMPLATE_BINS) % TEMPLATE_BINS
+            outside = max(0.0, self._low[s][b] - hip, hip - self._high[s][b])
+            c = min(c, _ramp(outside, cfg.residual_deg))
         return c
 
     def _end_stride(self, s: int) -> None:
@@ -266,8 +299,14 @@ class AssistGate:
         g = self.sides[s]
         w = 1.0 if g.template_strides == 0 else TEMPLATE_WEIGHT
         self._template[s] = (1.0 - w) * self._template[s] + w * mean
-        self._template_list[s] = self._template[s].tolist()
+        self._envelope(s)
         g.template_strides += 1
+
+    def _envelope(self, s: int) -> None:
+        t = self._template[s]
+        reach = [np.roll(t, k) for k in range(-TEMPLATE_REACH_BINS, TEMPLATE_REACH_BINS + 1)]
+        self._low[s] = np.min(reach, axis=0).tolist()
+        self._high[s] = np.max(reach, axis=0).tolist()
 
     # --- what the loop reports ----------------------------------------------------------
     def states(self) -> tuple[str, str]:

@@ -574,6 +574,7 @@ class ControlLoop:
         self.updates += 1
         if res.accepted:
             self.estimators[side].set_head(res.w, res.b)
+            self.gate.head_changed(side)
         else:
             self.rejected_updates += 1
         latency = (now_s - res.t_trigger_s) * 1e3

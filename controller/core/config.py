@@ -139,8 +139,9 @@ class AssistConfig:
     stride_spread_pct: float = 10.0
     #: Unsure: the estimate disagrees with the stride clock by this much (% of the cycle) ...
     disagree_pct: float = 25.0
-    #: ... or the hip is this far from the patient's recent strides at the estimated phase.
-    residual_deg: float = 10.0
+    #: ... or the hip is this far from every angle the patient's recent strides had within a
+    #: few percent of the estimated phase.
+    residual_deg: float = 6.0
     #: Assistance while unsure, as a fraction of the profile.
     reduced_scale: float = 0.25
     #: Fading out (when the patient stops) and back in, s.

@@ -683,7 +683,7 @@ def _run_method(
     clock_s = 0.0
     for k, (trial, rec, ft) in enumerate(zip(trials, recs, feats, strict=True)):
         start = round(trial.stabilization_s * rec.rate_hz)
-        log = _UpdateLog(run, clock_s, rec.rate_hz)
+        log = _UpdateLog(run, clock_s, rec.rate_hz, delay_ticks)
         testing = trial.phase == "testing"
         if testing and frozen is None:
             frozen = copy.deepcopy(adapters)
@@ -704,6 +704,7 @@ def _run_method(
             hs = None if strikes is None else strikes[k][s]
             lab = None if labels is None else labels[k][s]
             stops = None if not interrupts else interrupts[k][s]
+            log.side = s
             est = stream_side(adapters[s], *args, log, hs, lab, interrupts=stops)
             estimates.append(est)
             pe, te = _score(trial, rec, est, s, start, profiles)
@@ -727,7 +728,7 @@ def _run_method(
                 ret_phase if testing else None,
                 ret_torque if testing else None,
                 log.skipped,
-                _event_figures(cfg, trial, rec, estimates, strikes, k, profiles),
+                _event_figures(cfg, trial, rec, estimates, strikes, k, profiles, log.head_changes),
             )
         )
         clock_s += len(rec) / rec.rate_hz
@@ -742,8 +743,10 @@ def _event_figures(
     strikes: list[list[NDArray[np.int64]]] | None,
     k: int,
     profiles: TorqueProfiles,
+    head_changes: list[list[int]] | None = None,
 ) -> list[SideFigures] | None:
-    """The loop's gate over a trial with events, on this method's estimates."""
+    """The loop's gate over a trial with events, on this method's estimates (told of
+    each new head as the loop tells it)."""
     windows = rec.meta.get("event_windows")
     if not trial.events or not isinstance(windows, list):
         return None
@@ -753,7 +756,7 @@ def _event_figures(
         for s in range(2):
             hs[strikes[k][s][strikes[k][s] < len(rec)], s] = True
     est = np.stack(estimates, axis=1)
-    runs = run_gate(cfg.assist, rec.hip_deg, est, hs, rec.rate_hz)
+    runs = run_gate(cfg.assist, rec.hip_deg, est, hs, rec.rate_hz, head_changes=head_changes)
     task = trial.spec.task
     return [
         side_figures(
@@ -834,16 +837,24 @@ def _run_lstsq_bound(
 class _UpdateLog:
     """Collects what each update of one trial did (latency, steps, replayed tasks)."""
 
-    def __init__(self, run: MethodRun, clock_s: float, rate_hz: float) -> None:
+    def __init__(
+        self, run: MethodRun, clock_s: float, rate_hz: float, delay_ticks: int = 1
+    ) -> None:
         self.run, self.clock_s, self.rate_hz = run, clock_s, rate_hz
+        self.delay_ticks = delay_ticks
         self.updates = 0
         self.skipped = 0
         self.replayed: list[str] = []
+        #: Per side: the ticks a new head came into force (what the loop tells its gate).
+        self.head_changes: list[list[int]] = [[], []]
+        self.side = 0
 
     def __call__(self, sample_idx: int, result: UpdateResult) -> None:
         if result.skipped:
             self.skipped += 1
             return
+        if result.accepted:
+            self.head_changes[self.side].append(sample_idx + self.delay_ticks)
         self.updates += 1
         self.run.latency_ms.append(result.latency_ms)
         self.run.steps.append(result.steps)

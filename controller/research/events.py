@@ -67,9 +67,11 @@ def run_gate(
     heel_strikes: NDArray[np.bool_],
     rate_hz: float,
     zeroed: bool = True,
+    head_changes: Sequence[Sequence[int]] | None = None,
 ) -> list[GateRun]:
     """The loop's gate over a trial: ``hip_deg`` (n, 2) as the loop reads them,
-    ``est_pct`` (n, 2) the phase estimates, ``heel_strikes`` (n, 2) the source's."""
+    ``est_pct`` (n, 2) the phase estimates, ``heel_strikes`` (n, 2) the source's,
+    ``head_changes`` per side the ticks a new head came into force."""
     n = len(hip_deg)
     gate = AssistGate(cfg, rate_hz, zeroed=zeroed)
     down = 1.0 / max(cfg.fade_out_s * rate_hz, 1.0)
@@ -82,7 +84,11 @@ def run_gate(
     hips = hip_deg.tolist()
     est = est_pct.tolist()
     hs = heel_strikes.tolist()
+    changes = [set(c) for c in head_changes] if head_changes else [set(), set()]
     for k in range(n):
+        for s in range(2):
+            if k in changes[s]:
+                gate.head_changed(s)
         want, _ = gate.update(k, (hips[k][0], hips[k][1]), (est[k][0], est[k][1]),
                               (hs[k][0], hs[k][1]))  # fmt: skip
         for s in range(2):
