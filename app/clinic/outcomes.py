@@ -144,7 +144,8 @@ class OutcomeStore:
         self.sessions = sessions
         self.store = store
         # One try while the trial ends (SQLite itself waits out a lock for its busy timeout,
-        # 5 s): the Stop answers within seconds; the retry thread takes over after that.
+        # [storage] database_busy_timeout_s): the Stop answers within seconds; the retry
+        # thread takes over after that.
         self.attempts = attempts
         self.clock = clock
         self._pending: dict[int, tuple[Outcome, str]] = {}  # trial -> (outcome, why)

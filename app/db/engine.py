@@ -6,6 +6,7 @@ same code at PostgreSQL. Nothing is created at import time; the server builds on
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 from sqlalchemy import Engine, create_engine, event
@@ -14,31 +15,37 @@ from sqlalchemy.orm import Session, sessionmaker
 
 # How long a SQLite writer waits for another one's lock before failing (milliseconds). The
 # server, the CLI and tests may touch the same file; a few seconds covers any commit we make.
+# The server takes its own from ``[storage] database_busy_timeout_s``.
 SQLITE_BUSY_TIMEOUT_MS = 5000
 
 
-def _configure_sqlite(dbapi_connection: Any, _record: Any) -> None:
-    # Per-connection settings: SQLite forgets foreign_keys and busy_timeout on every new
-    # connection. WAL lets the dashboard read while a trial's rows are written, and it survives
-    # a crash better than the default rollback journal; it persists in the file once set.
-    cursor = dbapi_connection.cursor()
-    try:
-        cursor.execute("PRAGMA journal_mode=WAL")
-        cursor.execute("PRAGMA foreign_keys=ON")
-        cursor.execute(f"PRAGMA busy_timeout={SQLITE_BUSY_TIMEOUT_MS}")
-        # NORMAL is durable across application crashes in WAL mode and much faster than FULL.
-        cursor.execute("PRAGMA synchronous=NORMAL")
-    finally:
-        cursor.close()
+def _sqlite_settings(busy_timeout_ms: int) -> Callable[[Any, Any], None]:
+    def configure(dbapi_connection: Any, _record: Any) -> None:
+        # Per-connection settings: SQLite forgets foreign_keys and busy_timeout on every new
+        # connection. WAL lets the dashboard read while a trial's rows are written, and it
+        # survives a crash better than the default rollback journal; it persists in the file.
+        cursor = dbapi_connection.cursor()
+        try:
+            cursor.execute("PRAGMA journal_mode=WAL")
+            cursor.execute("PRAGMA foreign_keys=ON")
+            cursor.execute(f"PRAGMA busy_timeout={int(busy_timeout_ms)}")
+            # NORMAL is durable across application crashes in WAL mode and much faster than
+            # FULL.
+            cursor.execute("PRAGMA synchronous=NORMAL")
+        finally:
+            cursor.close()
+
+    return configure
 
 
-def make_engine(url: str) -> Engine:
-    """An engine for ``url``; SQLite gets WAL, foreign keys and a busy timeout."""
+def make_engine(url: str, busy_timeout_ms: int = SQLITE_BUSY_TIMEOUT_MS) -> Engine:
+    """An engine for ``url``; SQLite gets WAL, foreign keys and a busy timeout of
+    ``busy_timeout_ms`` (PostgreSQL waits for locks as its server is configured)."""
     parsed = make_url(url)
     if parsed.get_backend_name() == "sqlite":
         # The server hands sessions to worker threads (FastAPI runs sync routes in a pool).
         engine = create_engine(url, connect_args={"check_same_thread": False})
-        event.listen(engine, "connect", _configure_sqlite)
+        event.listen(engine, "connect", _sqlite_settings(busy_timeout_ms))
         return engine
     # Long-lived server: a dropped PostgreSQL connection should be replaced, not surface a 500.
     return create_engine(url, pool_pre_ping=True)

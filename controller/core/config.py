@@ -299,6 +299,10 @@ class StorageConfig:
     recording_kb_per_s: float = 40.0
     #: Space held back for storing an outcome when the disk fills, MB (0: none).
     reserve_mb: float = 8.0
+    #: How long a SQLite write waits for another writer's lock before it fails, s (its
+    #: busy timeout). A trial's Stop waits this long once; then the outcome is kept in its
+    #: sidecar and stored when the lock is gone.
+    database_busy_timeout_s: float = 5.0
 
 
 @dataclass(frozen=True)
@@ -434,6 +438,11 @@ def validate(cfg: Config) -> None:
     for name in ("min_free_mb", "recording_kb_per_s", "reserve_mb"):
         if not getattr(st, name) >= 0:
             raise ConfigError(f"storage.{name} must be >= 0, got {getattr(st, name)}")
+    if not 0 < st.database_busy_timeout_s <= 600:
+        raise ConfigError(
+            "storage.database_busy_timeout_s must be in (0, 600] s, "
+            f"got {st.database_busy_timeout_s}"
+        )
     if cfg.device not in DEVICE_NAMES:
         raise ConfigError(f"device must be one of {', '.join(DEVICE_NAMES)}, got {cfg.device!r}")
     _validate_can(cfg.can)

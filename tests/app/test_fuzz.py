@@ -11,6 +11,7 @@ which would hide the server errors the fuzzer is looking for.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import os
 import struct
@@ -30,6 +31,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis.errors import Unsatisfiable
 from schemathesis.checks import not_a_server_error
 from schemathesis.specs.openapi.checks import response_schema_conformance
+from sqlalchemy import text
 
 from app.db import crud
 from app.db.models import Recording, Snapshot
@@ -45,16 +47,20 @@ from tests.app.conftest import TOKEN
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
 SPEC = TrialSpec(Task.LG, 1.0, adapt=False, heel_strikes=HeelStrikeSource.FORCE_PLATE)
 SECRET = b"not a recording: outside the recordings folder\n"
+#: Not the default (5 s): the app's database connections must take it from the config.
+BUSY_TIMEOUT_S = 2.5
 
 
 def _build_app(data: Path) -> tuple[FastAPI, list[tuple[Any, ...]]]:
     """The clinic app on ``data``, with the runtime start stubbed out (module docstring)."""
     (data / "recordings").mkdir(parents=True)
+    config = load_config()
+    storage = dataclasses.replace(config.storage, database_busy_timeout_s=BUSY_TIMEOUT_S)
     settings_ = Settings(
         data_dir=data,
         database_url=f"sqlite:///{data / 'hipexo.db'}",
         token=TOKEN,
-        config=load_config(),
+        config=dataclasses.replace(config, storage=storage),
     )
     app = create_app(settings_)
     calls: list[tuple[Any, ...]] = []
@@ -180,6 +186,12 @@ def test_huge_ids_are_refused_not_a_server_error(fuzz_app: FastAPI, url: str) ->
     with TestClient(fuzz_app, raise_server_exceptions=False) as c:
         r = c.get(url, headers=AUTH)
     assert r.status_code in (404, 422), r.status_code
+
+
+def test_the_database_waits_for_a_lock_as_long_as_configured(fuzz_app: FastAPI) -> None:
+    """[storage] database_busy_timeout_s is SQLite's busy timeout on the app's connections."""
+    with fuzz_app.state.hipexo.sessions() as db:
+        assert db.execute(text("PRAGMA busy_timeout")).scalar() == BUSY_TIMEOUT_S * 1000
 
 
 def test_422_bodies_match_the_documented_schema(fuzz_app: FastAPI) -> None:

@@ -115,12 +115,29 @@ def _wait_idle(c, seconds: float = 120.0) -> dict:  # noqa: ANN001
     raise AssertionError("the runtime did not become ready")
 
 
+def _assisting(c, updates: int, torque_nm: float, seconds: float = 120.0) -> None:  # noqa: ANN001
+    """Let the running trial walk until the loop has made ``updates`` adaptation updates
+    and commanded over ``torque_nm`` (what the test asserts of the trial's summary; a
+    fixed 25 s used to be waited). Returns early if the trial ends (a fault: the caller
+    reads it)."""
+    deadline, peak = time.monotonic() + seconds, 0.0
+    while time.monotonic() < deadline:
+        st = c.get("/api/status").json()
+        if st["trial"] is None:
+            return
+        latest = st.get("latest") or {}
+        peak = max([peak, *(abs(v) for v in latest.get("torque_nm") or ())])
+        if latest.get("loop", {}).get("updates", 0) >= updates and peak > torque_nm:
+            return
+        time.sleep(0.3)
+
+
 def _assisted_trial(c, sess: int) -> dict:  # noqa: ANN001
     # No heel_strikes in the body: the lab's configured source (kinematic) must hold.
     trial = c.post(f"/api/sessions/{sess}/trials", json={"task": "LG", "speed_mps": 1.0})
     assert trial.status_code == 201, trial.text
     assert trial.json()["heel_strikes"] == "kinematic"
-    time.sleep(25.0)
+    _assisting(c, updates=3, torque_nm=1.0)
     r = c.post(f"/api/trials/{trial.json()['id']}/stop")
     if r.status_code == 409:  # it had already ended (a fault): read it
         r = c.get(f"/api/trials/{trial.json()['id']}")

@@ -17,11 +17,19 @@ pytestmark = pytest.mark.slow
 
 
 def _wait_updates(c, trial_id: int, seconds: float) -> None:  # noqa: ANN001
+    """Let the trial run, checking once a second that it does, until what the test asserts
+    afterwards has happened: over 1000 ticks, six updates and a replay buffer with bins (a
+    fixed 35 s used to be waited; about 15 s reach this). The trial's own summary and
+    buffer are then asserted; the ceiling only bounds a trial that never gets there."""
     deadline = time.monotonic() + seconds
     while time.monotonic() < deadline:
         status = c.get("/api/status").json()
         assert status["trial"]["id"] == trial_id
         assert status["processes"]["controller"]["alive"]
+        loop = (status.get("latest") or {}).get("loop", {})
+        update = status.get("latest_update") or {}
+        if loop.get("ticks", 0) > 1100 and loop.get("updates", 0) >= 6 and update.get("bins"):
+            return
         time.sleep(1.0)
 
 
@@ -49,7 +57,7 @@ def test_two_visits_with_a_server_restart_between(server: Server, tmp_path: Path
         )
         status = c.get("/api/status").json()
         assert all(p["alive"] and p["pid"] for p in status["processes"].values())
-        _wait_updates(c, trial["id"], 35.0)
+        _wait_updates(c, trial["id"], 120.0)
         r = c.post(f"/api/trials/{trial['id']}/stop")
         assert r.status_code == 200, r.text
         done = r.json()

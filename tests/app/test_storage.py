@@ -208,17 +208,22 @@ def test_a_locked_database_across_a_stop_keeps_the_outcome_and_applies_it_later(
     data = tmp_path / "data"
     data.mkdir()
     db = data / "hipexo.db"
-    with _serving(data) as srv, srv.client() as c:
+    # Binning from the first update on (not after 4 per side, about 20 s of walking), and a
+    # locked write given up after 0.5 s (not 5 s): each refused write below waits that long.
+    cfg = tmp_path / "lock.toml"
+    cfg.write_text(
+        (Path("configs/hipexo.toml").read_text())
+        .replace("binning_after_updates = 4", "binning_after_updates = 1")
+        .replace("database_busy_timeout_s = 5.0", "database_busy_timeout_s = 0.5")
+    )
+    with _serving(data, args=["--config", str(cfg)]) as srv, srv.client() as c:
         sid, sess = _visit(c, "LOCK-1")
         trial = _start(c, sess)
-        # Enough updates that the replay buffer has bins (binning starts after 4 per side).
+        # The replay buffer has bins, so the stored snapshot must carry them.
         _wait(
-            lambda: (
-                (c.get("/api/status").json().get("latest") or {}).get("loop", {}).get("updates", 0)
-                >= 12
-            ),
+            lambda: (c.get("/api/status").json().get("latest_update") or {}).get("bins", 0) >= 1,
             180,
-            "a dozen adaptation updates",
+            "the replay buffer's first bin",
         )
         lock = _hold_exclusive(db)
         try:

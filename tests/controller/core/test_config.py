@@ -26,6 +26,7 @@ def test_shipped_config_loads_with_paper_values() -> None:
         ("[adaptation]\nreplay_k = 'four'\n", "must be an integer"),
         ("[adaptation]\nmethod = 'magic'\n", "no_replay"),
         ("device = [\n", "not valid TOML"),
+        ("[storage]\ndatabase_busy_timeout_s = 0\n", "database_busy_timeout_s must be in (0, 600]"),
     ],
 )
 def test_bad_config_is_refused_with_the_key(tmp_path: Path, text: str, needle: str) -> None:
