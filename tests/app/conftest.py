@@ -110,7 +110,9 @@ class Server:
         it sets the dashboard cookie and redirects to the bare address."""
         return f"http://127.0.0.1:{self.dashboard_port}/?token={TOKEN}"
 
-    def start(self, timeout_s: float = 60.0) -> None:
+    def start(self, timeout_s: float = 240.0) -> None:
+        """Start and wait until it answers; the ceiling is generous (a loaded 2-core host
+        measured over 60 s), the wait ends as soon as it answers."""
         env = dict(os.environ, HIPEXO_TOKEN=TOKEN, HIPEXO_DATABASE_URL=self.database_url)
         log = self.log_path.open("ab")
         self.proc = subprocess.Popen(
