@@ -325,10 +325,10 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:
-    from app.db.health import DatabaseRefused
-    from app.server import serve
     from app.settings import Settings
 
+    # The settings first: a bad token, config or data dir is refused within a second,
+    # before the server's modules (FastAPI, viser, the runtime, scipy) have loaded.
     settings = Settings.build(
         data_dir=Path(args.data_dir) if args.data_dir else None,
         config_path=args.config,
@@ -336,6 +336,9 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         dashboard_port=args.dashboard_port,
         new_database=args.new_database,
     )
+    from app.db.health import DatabaseRefused
+    from app.server import serve
+
     try:
         serve(settings)
     except DatabaseRefused as exc:
