@@ -9,6 +9,7 @@ traceback.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 from collections.abc import Sequence
@@ -326,9 +327,14 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 def _cmd_serve(args: argparse.Namespace) -> int:
     from app.db.health import DatabaseRefused
+    from app.instance import hold_data_dir
     from app.server import serve
     from app.settings import Settings
 
+    # The data dir's lock before anything of it is read: a second server touches nothing.
+    data_lock = hold_data_dir(
+        _data_dir(args), f"hipexo serve (API port {args.api_port})", "this server does not start"
+    )
     settings = Settings.build(
         data_dir=Path(args.data_dir) if args.data_dir else None,
         config_path=args.config,
@@ -337,9 +343,32 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         new_database=args.new_database,
     )
     try:
-        serve(settings)
+        serve(settings, data_lock)
     except DatabaseRefused as exc:
         raise UsageError(str(exc)) from None
+    return 0
+
+
+def _data_dir(args: argparse.Namespace) -> Path:
+    """The data dir as ``serve`` resolves it (``--data-dir``, else the repository root)."""
+    from controller.core.config import REPO_ROOT
+
+    return (Path(args.data_dir) if args.data_dir else REPO_ROOT).resolve()
+
+
+def _cmd_estop(args: argparse.Namespace) -> int:
+    from app.instance import NoServer, send_estop
+
+    data_dir = _data_dir(args)
+    try:
+        reply, took_ms = send_estop(data_dir, timeout_s=args.timeout)
+    except NoServer as exc:
+        raise UsageError(f"{exc}; the E-STOP was not pressed") from None
+    if not reply.get("ok"):
+        raise UsageError(f"the server refused: {reply.get('error')}")
+    trial = reply.get("trial")
+    what = f"trial {trial} aborted" if trial is not None else "no trial was running"
+    print(f"E-STOP latched ({what}) in {took_ms:.1f} ms; clear it on the page or the API")
     return 0
 
 
@@ -357,13 +386,15 @@ def _cmd_soak(args: argparse.Namespace) -> int:
 
 
 def _cmd_recover(args: argparse.Namespace) -> int:
-    from controller.recording.recorder import recover
+    from controller.recording.recorder import RecordingInUse, recover
 
     src = Path(args.file)
     if not src.is_file():
         raise UsageError(f"recording not found: {src}")
     try:
         report = recover(src, Path(args.out) if args.out else None)
+    except RecordingInUse as exc:
+        raise UsageError(str(exc)) from None
     except ValueError as exc:
         raise UsageError(f"{src} is not an MCAP recording ({exc})") from None
     print(report.describe())
@@ -372,10 +403,10 @@ def _cmd_recover(args: argparse.Namespace) -> int:
 
 def _data_dir_and_url(args: argparse.Namespace) -> tuple[Path, str]:
     """The data dir and database URL exactly as ``serve`` would use them (nothing made)."""
-    from controller.core.config import REPO_ROOT, load_config
+    from controller.core.config import load_config
 
     load_config(args.config)  # the same file serve reads; a broken one is named here too
-    data_dir = (Path(args.data_dir) if args.data_dir else REPO_ROOT).resolve()
+    data_dir = _data_dir(args)
     url = os.environ.get("HIPEXO_DATABASE_URL") or f"sqlite:///{data_dir / 'hipexo.db'}"
     return data_dir, url
 
@@ -397,7 +428,8 @@ def _cmd_restore(args: argparse.Namespace) -> int:
 
     data_dir, url = _data_dir_and_url(args)
     try:
-        report = restore(archive=Path(args.file), data_dir=data_dir, database_url=url)
+        with _holding(data_dir, "hipexo restore", "nothing was restored"):
+            report = restore(archive=Path(args.file), data_dir=data_dir, database_url=url)
     except BackupError as exc:
         raise UsageError(str(exc)) from None
     print(
@@ -407,12 +439,23 @@ def _cmd_restore(args: argparse.Namespace) -> int:
     return 0
 
 
+def _holding(data_dir: Path, what: str, refused: str) -> contextlib.AbstractContextManager[Any]:
+    """The data dir's lock while a command writes into it (a running server holds it:
+    refused, naming its pid); nothing to hold where the data dir is not a folder yet."""
+    from app.instance import hold_data_dir
+
+    if data_dir.exists() and not data_dir.is_dir():
+        return contextlib.nullcontext()
+    return hold_data_dir(data_dir, what, refused)
+
+
 def _cmd_db(args: argparse.Namespace) -> int:
     from app.db.migrate import current, upgrade
     from app.settings import Settings
 
-    settings = Settings.build(data_dir=Path(args.data_dir) if args.data_dir else None)
-    upgrade(settings.database_url)
+    with _holding(_data_dir(args), "hipexo db upgrade", "the database was not changed"):
+        settings = Settings.build(data_dir=Path(args.data_dir) if args.data_dir else None)
+        upgrade(settings.database_url)
     print(f"database at revision {current(settings.database_url)}: {settings.database_url}")
     return 0
 
@@ -809,6 +852,17 @@ def _add_hw(sub: _Subcommands) -> None:
     q.set_defaults(handler=_cmd_hw_check)
 
 
+def _add_estop(sub: _Subcommands) -> None:
+    p = sub.add_parser(
+        "estop",
+        help="press the E-STOP of the server on a data dir through its local control "
+        "socket (no network, no token: the socket is the server user's only)",
+    )
+    p.add_argument("--data-dir", default=None, metavar="DIR", help="as for serve")
+    p.add_argument("--timeout", type=_positive_float, default=2.0, metavar="S", help="default 2")
+    p.set_defaults(handler=_cmd_estop)
+
+
 def _add_db(sub: _Subcommands) -> None:
     p = sub.add_parser("db", help="database maintenance")
     p.add_argument("action", choices=("upgrade",))
@@ -829,6 +883,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_trial(sub)
     _add_bench(sub)
     _add_serve(sub)
+    _add_estop(sub)
     _add_backup(sub)
     _add_restore(sub)
     _add_soak(sub)

@@ -9,9 +9,11 @@ become 404 / 409 / 422 with a message naming what is wrong; a bad request never 
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import os
+import time
 from collections.abc import AsyncIterator, Callable
 from contextlib import AbstractAsyncContextManager, asynccontextmanager
 from typing import Any
@@ -42,6 +44,7 @@ from app.db.health import check_database
 from app.db.migrate import upgrade
 from app.settings import TOKEN_FILE, Settings, torque_reference
 from app.supervisor import Supervisor, TrialResult
+from controller.core.locks import ExclusiveLock
 from controller.core.tasks import TASK_NAMES
 
 log = logging.getLogger(__name__)
@@ -318,13 +321,24 @@ class PortDispatch:
             await self.api(scope, receive, send)
 
 
-def serve(settings: Settings) -> None:
+def serve(settings: Settings, data_lock: ExclusiveLock | None = None) -> None:
+    """Serve until stopped. ``data_lock``: the data dir's lock, taken by the caller
+    before anything of the data dir was read (taken here if not given); held, with the
+    bus's, until the server ends (:mod:`app.instance`)."""
     import uvicorn
 
     from app.access import HostGuard, PortBusy, listen_socket, redact_server_logs
+    from app.instance import ControlSocket, hold_bus, hold_data_dir, raise_descriptor_limit
+    from app.serving import ManagedServer, ShedH11Protocol, limit_repeats
     from web.dashboard.gate import WS_MAX_BYTES, Gate, local_names
     from web.dashboard.page import profiles_for, start_dashboard
 
+    what = f"hipexo serve (API port {settings.api_port})"
+    if data_lock is None:
+        data_lock = hold_data_dir(settings.data_dir, what, "this server does not start")
+    bus_lock = hold_bus(settings.config.can, what) if settings.config.device == "can" else None
+    descriptors = raise_descriptor_limit()
+    log.info("%s", descriptors)
     # Both ports first (SO_REUSEADDR, as uvicorn binds): a port in use is named before
     # anything starts, and TIME_WAIT connections of a stopped server do not block a restart.
     try:
@@ -343,6 +357,7 @@ def serve(settings: Settings) -> None:
     except BaseException:
         state.supervisor.shutdown()
         raise
+    control = ControlSocket(settings.data_dir, lambda who: _local_estop(state, who))
     names = local_names(settings.host)
     token_file = settings.data_dir / TOKEN_FILE
     gate = Gate(
@@ -356,11 +371,14 @@ def serve(settings: Settings) -> None:
     config = uvicorn.Config(
         HostGuard(PortDispatch(app, gate, settings.dashboard_port), names),
         log_level="info",
+        http=ShedH11Protocol,  # connections capped per port, a header timeout
+        timeout_graceful_shutdown=2,  # open connections do not hold a stop
         ws_max_size=WS_MAX_BYTES,
         ws_per_message_deflate=False,  # the loop shares the cores; viser sends uncompressed
         proxy_headers=False,  # X-Forwarded-For from any local program would forge the client
     )
     redact_server_logs()
+    limit_repeats()
     print(f"hipexo clinic server ({device_description(settings)}), data in {settings.data_dir}")
     print(f"  API:       http://{settings.host}:{settings.api_port}/api  (docs: /docs)")
     print(f"  dashboard: {dashboard.url}/?token={quote(settings.token, safe='')}")
@@ -369,9 +387,52 @@ def serve(settings: Settings) -> None:
         f"{token_file}: 'Authorization: Bearer <token>'",
         flush=True,
     )
+    print(f"  E-STOP without the network: hipexo estop --data-dir {settings.data_dir}")
+    print(f"  {descriptors}", flush=True)
     try:
-        uvicorn.Server(config).run(sockets=sockets)
+        ManagedServer(config, lambda why: _force_stop(state, why)).run(sockets=sockets)
     finally:
+        control.close()
         dashboard.stop()
         for sock in sockets:
             sock.close()
+        _end_children(1.0)
+        for lock in (bus_lock, data_lock):
+            if lock is not None:
+                lock.release()
+
+
+def _local_estop(state: AppState, who: str) -> int | None:
+    """E-STOP from the control socket, audited as the local process that pressed it."""
+    with acting(Actor("control socket", who)):
+        return state.clinic.estop()
+
+
+def _end_children(wait_s: float) -> None:
+    """Every child process still alive after the stop: waited for up to ``wait_s``, then
+    SIGKILLed (they ignore SIGTERM; Python's exit would wait for them without a timeout)."""
+    import multiprocessing
+    import signal
+
+    deadline = time.monotonic() + wait_s
+    for child in multiprocessing.active_children():
+        child.join(max(0.0, deadline - time.monotonic()))
+        if child.is_alive() and child.pid is not None:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(child.pid, signal.SIGKILL)
+            child.join(1.0)
+
+
+def _force_stop(state: AppState, why: str) -> None:
+    """The stop forced (a second signal, or the deadline): E-STOP first (zero torque on
+    the next tick), a second for the trial to end, every child killed; exit status 1.
+    A trial left ``running`` is closed (aborted, recording recovered) at the next start."""
+    print(f"hipexo serve: {why}: forcing the stop (E-STOP latched, processes killed)", flush=True)
+    with contextlib.suppress(Exception):
+        state.supervisor.estop()
+    deadline = time.monotonic() + 1.0
+    while state.supervisor.running_trial is not None and time.monotonic() < deadline:
+        time.sleep(0.02)
+    with contextlib.suppress(Exception):
+        _end_children(0.0)
+    os._exit(1)

@@ -31,6 +31,7 @@ from typing import Any
 
 from app.clinic.recordings import sha256_of
 from app.db.health import quick_check, sqlite_path
+from app.instance import LOCK_FILE
 from app.settings import DIR_MODE, FILE_MODE
 from controller.recording.recorder import RESERVE_NAME
 
@@ -162,7 +163,7 @@ def restore(*, archive: Path, data_dir: Path, database_url: str) -> BackupReport
             f"is {target_db}: unset HIPEXO_DATABASE_URL or point it there"
         )
     if data_dir.exists():
-        present = [p.name for p in data_dir.iterdir()]
+        present = [p.name for p in data_dir.iterdir() if p.name != LOCK_FILE]  # ours
         if present:
             raise BackupError(
                 f"{data_dir} is not empty ({', '.join(sorted(present)[:5])}); restore only "

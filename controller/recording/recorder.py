@@ -67,6 +67,7 @@ from mcap.records import (
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
+from controller.core.locks import lock_for_writing, writer_pid
 from controller.recording import topics
 
 __all__ = [
@@ -75,6 +76,7 @@ __all__ = [
     "TOPICS",
     "Recorder",
     "RecordingError",
+    "RecordingInUse",
     "RecordingStats",
     "RecoveryReport",
     "TopicSpec",
@@ -105,6 +107,10 @@ _COMPRESSION: Final[Mapping[str, CompressionType]] = {
     "lz4": CompressionType.LZ4,
     "none": CompressionType.NONE,
 }
+
+
+class RecordingInUse(RuntimeError):
+    """A ``.part`` file that a running recorder (another process) still writes."""
 
 
 class RecordingError(RuntimeError):
@@ -471,6 +477,8 @@ class Recorder:
             raise FileExistsError(
                 f"{self.part_path} exists: an interrupted recording; recover() it first"
             ) from None
+        # Marked as being written: recover() in another process refuses it, naming us.
+        lock_for_writing(file.fileno())
         self._file = file
         writer = Writer(file, chunk_size=self._chunk_size, compression=self._compression)
         writer.start(profile=_PROFILE, library=_LIBRARY)
@@ -1078,9 +1086,17 @@ def recover(
     it is kept (CRC-checked), the complete messages at the start of a chunk cut short are
     salvaged, metadata and attachments are carried over, and a ``"hipexo.recovery"``
     metadata record says what happened. A file that is already valid is copied unchanged.
-    Raises ValueError if the input is not an MCAP file at all.
+    Raises ValueError if the input is not an MCAP file at all, and
+    :class:`RecordingInUse` (touching nothing) if a live recorder still writes it.
     """
     src = Path(path_in)
+    live = writer_pid(src)
+    if live is not None:
+        raise RecordingInUse(
+            f"{src} is still being written by process {live} (a trial is recording into "
+            "it); nothing was touched: it is finished when that trial ends, or recovered "
+            "by its server if that process dies"
+        )
     dst = _recovered_path(src, path_out)
     size = src.stat().st_size
     tmp = dst.with_name(dst.name + ".recovering")

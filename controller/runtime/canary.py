@@ -41,7 +41,6 @@ import math
 import multiprocessing
 import os
 import queue
-import signal
 import time
 from collections import deque
 from collections.abc import Callable, Iterable, Sequence
@@ -52,7 +51,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from controller.control.stats import StreamingHistogram
-from controller.runtime.workers import WorkerProcess, watch_parent
+from controller.runtime.workers import (
+    SharedFlag,
+    WorkerProcess,
+    ignore_stop_signals,
+    watch_parent,
+)
 
 FloatArray = NDArray[np.float64]
 Clock = Callable[[], float]
@@ -392,7 +396,8 @@ def _canary_main(
 
         scheduling = apply_scheduling(rt[0], rt[1], cpu=None).as_dict()
 
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # its owner stops it
+    # Its owner stops it, also when a service manager signals the whole process group.
+    ignore_stop_signals()  # the runtime decides when we stop
     watch_parent(parent_pid, stop, 0.2, name="canary-parent")
     run_canary(stop, out, period_s, spin_s, ready=ready, scheduling=scheduling)
 
@@ -418,8 +423,11 @@ class CanaryProcess:
         #: (policy, priority) the canary asks for (None: it keeps its parent's).
         self.rt = rt
         self.monitor = CanaryMonitor(late_ms=late_ms, period_s=period_s)
-        self._stop = self._ctx.Event()
-        self._ready = self._ctx.Event()
+        # Flags that take no lock: a multiprocessing Event's set() waits, without a
+        # timeout, for every process sleeping in its wait() to wake - a canary killed
+        # there (SIGTERM to the whole process group) hung the server's stop for good.
+        self._stop = SharedFlag(self._ctx)
+        self._ready = SharedFlag(self._ctx)
         self._queue = self._ctx.Queue(maxsize=queue_batches)
         self._proc: WorkerProcess | None = None
 

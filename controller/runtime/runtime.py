@@ -55,7 +55,6 @@ import math
 import multiprocessing
 import os
 import queue
-import signal
 import threading
 import time
 from collections import deque
@@ -108,7 +107,13 @@ from controller.runtime.trial_phases import (
     RuntimeError_,
     TrialPhases,
 )
-from controller.runtime.workers import Heartbeat, NotReady, WorkerProcess
+from controller.runtime.workers import (
+    Heartbeat,
+    NotReady,
+    SharedFlag,
+    WorkerProcess,
+    ignore_stop_signals,
+)
 
 __all__ = [
     "EStopLatched",
@@ -161,36 +166,6 @@ class TrialResult:
     snapshots: tuple[bytes, bytes] | None
     bins: tuple[int, int]
     fault: str | None = None
-
-
-class SharedFlag:
-    """A flag shared with child processes that takes no lock.
-
-    A ``multiprocessing.Event`` takes a lock in every ``is_set()``; a process stopped
-    (SIGSTOP) or killed while holding it blocks every other process's ``set()`` - the
-    E-STOP among them. One shared byte cannot be held. ``wait`` polls every 2 ms.
-    """
-
-    def __init__(self, ctx: BaseContext) -> None:
-        self._value = ctx.RawValue("b", 0)
-
-    def is_set(self) -> bool:
-        return bool(self._value.value)
-
-    def set(self) -> None:
-        self._value.value = 1
-
-    def clear(self) -> None:
-        self._value.value = 0
-
-    def wait(self, timeout: float | None = None, /) -> bool:
-        deadline = None if timeout is None else time.monotonic() + timeout
-        while not self._value.value:
-            left = 0.002 if deadline is None else min(0.002, deadline - time.monotonic())
-            if left <= 0:
-                return False
-            time.sleep(left)
-        return True
 
 
 @dataclass
@@ -257,7 +232,7 @@ def _controller_main(
     beat: Any,
     tick: Any,
 ) -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the runtime decides when we stop
+    ignore_stop_signals()  # the runtime decides when we stop
     from controller.runtime.controller_process import (
         THREAD_STACK_BYTES,
         serve_controller,
@@ -276,7 +251,7 @@ def _controller_main(
 def _adaptation_main(
     cfg: Config, control: Any, jobs: Any, results: Any, replies: Any, parent_pid: int
 ) -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    ignore_stop_signals()  # the runtime decides when we stop
     from controller.runtime.adaptation_process import serve_adaptation
 
     serve_adaptation(cfg, control, jobs, results, replies, parent_pid)

@@ -47,6 +47,18 @@ class NotReady(Exception):
         self.cause, self.exitcode = cause, exitcode
 
 
+def ignore_stop_signals() -> None:
+    """A worker ignores SIGINT and SIGTERM: its owner ends it (a message, a flag, then
+    :meth:`WorkerProcess.end`), and it ends by itself when its owner is gone.
+
+    Ctrl-C in a terminal, ``kill -TERM -- -PGID`` and a systemd stop signal the whole
+    process group. A worker that died of that signal at once took the motors' answers
+    from a stop that fades the torque, and killed the canary inside a lock the server's
+    stop then waited on for good."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+
+
 def parent_alive(parent_pid: int | None) -> bool:
     """Whether ``parent_pid`` is still this process's parent (None: no parent watched)."""
     return parent_pid is None or os.getppid() == parent_pid
@@ -155,6 +167,36 @@ class WorkerProcess:
         self.join(timeout_s)
         self.end(grace_s)
         return self.exitcode
+
+
+class SharedFlag:
+    """A flag shared with child processes that takes no lock.
+
+    A ``multiprocessing.Event`` takes a lock in every ``is_set()``; a process stopped
+    (SIGSTOP) or killed while holding it blocks every other process's ``set()`` - the
+    E-STOP among them. One shared byte cannot be held. ``wait`` polls every 2 ms.
+    """
+
+    def __init__(self, ctx: BaseContext) -> None:
+        self._value = ctx.RawValue("b", 0)
+
+    def is_set(self) -> bool:
+        return bool(self._value.value)
+
+    def set(self) -> None:
+        self._value.value = 1
+
+    def clear(self) -> None:
+        self._value.value = 0
+
+    def wait(self, timeout: float | None = None, /) -> bool:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while not self._value.value:
+            left = 0.002 if deadline is None else min(0.002, deadline - time.monotonic())
+            if left <= 0:
+                return False
+            time.sleep(left)
+        return True
 
 
 class Heartbeat:

@@ -55,7 +55,6 @@ import logging
 import math
 import multiprocessing
 import os
-import signal
 import sys
 import threading
 import time
@@ -97,7 +96,13 @@ from controller.hardware.sensors import (
     encode_truth,
     parse_sensor_frame,
 )
-from controller.runtime.workers import NotReady, WorkerProcess, end_process, parent_alive
+from controller.runtime.workers import (
+    NotReady,
+    WorkerProcess,
+    end_process,
+    ignore_stop_signals,
+    parent_alive,
+)
 from controller.sim.gait import (
     DEFAULT_VARIABILITY,
     POPULATIONS,
@@ -998,7 +1003,7 @@ def _device_process_main(
     # Ctrl-C in a terminal reaches the whole process group. The controller answers it
     # by fading torque to zero, which needs the motors to keep answering; the parent
     # ends the device with ``shutdown`` once that is done (or dies, which is seen too).
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    ignore_stop_signals()  # the runtime decides when we stop
     run_device(spec, ready, events, shutdown, parent_pid=parent_pid)
 
 

@@ -17,7 +17,6 @@ import logging
 import multiprocessing
 import os
 import queue
-import signal
 import threading
 from dataclasses import dataclass
 from multiprocessing.context import BaseContext
@@ -26,7 +25,13 @@ from typing import Any
 from controller.core.config import CanConfig, Config
 from controller.core.messages import TrialPlan
 from controller.runtime.devices import Connection, DeviceStatus, DeviceUnavailable
-from controller.runtime.workers import NotReady, WorkerProcess, watch_parent
+from controller.runtime.workers import (
+    NotReady,
+    SharedFlag,
+    WorkerProcess,
+    ignore_stop_signals,
+    watch_parent,
+)
 from controller.sim.device import DeviceSpec, serve_forever
 
 log = logging.getLogger(__name__)
@@ -52,7 +57,7 @@ def _warm_main(
     not the loop; and at the loop's own priority, a device computing its next stretch of
     walking on the loop's core kept the loop waiting (SCHED_FIFO does not preempt at
     equal priority) past the motors' 50 ms watchdog."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the runtime decides when we stop
+    ignore_stop_signals()  # the runtime decides when we stop
     if rt is not None:
         from controller.runtime.realtime import apply_scheduling
 
@@ -99,7 +104,8 @@ class SimLink:
 
     def _spawn(self) -> _Warm:
         ctx = self.ctx
-        specs, ready, events, shutdown = ctx.Queue(maxsize=1), ctx.Queue(), ctx.Queue(), ctx.Event()
+        specs, ready, events = ctx.Queue(maxsize=1), ctx.Queue(), ctx.Queue()
+        shutdown = SharedFlag(ctx)  # takes no lock a killed device could leave held
         rt = (self.cfg.control.rt_policy, self.cfg.control.rt_priority)
         args = (specs, ready, events, shutdown, os.getpid(), rt)
         process = WorkerProcess(ctx, _warm_main, args, "hipexo-sim-device").start()

@@ -91,8 +91,11 @@ class Server:
         database_url: str,
         extra_args: list[str] | None = None,
         log_path: Path | None = None,
+        popen: dict[str, Any] | None = None,
     ) -> None:
         self.data_dir, self.database_url = data_dir, database_url
+        #: More keyword arguments of ``subprocess.Popen`` (a session, a descriptor limit).
+        self.popen = popen or {}
         self.extra_args = extra_args or []
         #: The server's output (default: server.log in the data dir).
         self.log_path = log_path or data_dir / "server.log"
@@ -130,6 +133,7 @@ class Server:
             env=env,
             stdout=log,
             stderr=subprocess.STDOUT,
+            **self.popen,
         )
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
