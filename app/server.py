@@ -329,7 +329,7 @@ def serve(settings: Settings, data_lock: ExclusiveLock | None = None) -> None:
 
     from app.access import HostGuard, PortBusy, listen_socket, redact_server_logs
     from app.instance import ControlSocket, hold_bus, hold_data_dir, raise_descriptor_limit
-    from app.serving import ManagedServer, ShedH11Protocol, limit_repeats
+    from app.serving import ACCEPT_BACKLOG, ManagedServer, ShedH11Protocol, limit_repeats
     from web.dashboard.gate import WS_MAX_BYTES, Gate, local_names
     from web.dashboard.page import profiles_for, start_dashboard
 
@@ -372,6 +372,7 @@ def serve(settings: Settings, data_lock: ExclusiveLock | None = None) -> None:
         HostGuard(PortDispatch(app, gate, settings.dashboard_port), names),
         log_level="info",
         http=ShedH11Protocol,  # connections capped per port, a header timeout
+        backlog=ACCEPT_BACKLOG,  # bounds each accept burst (app/serving.py)
         timeout_graceful_shutdown=2,  # open connections do not hold a stop
         ws_max_size=WS_MAX_BYTES,
         ws_per_message_deflate=False,  # the loop shares the cores; viser sends uncompressed

@@ -6,7 +6,8 @@
   request head by then is closed). uvicorn itself times out only idle keep-alive
   connections after a response (``timeout_keep_alive``), so 1,100 connections that never
   send a byte held 1,100 descriptors for good and starved the E-STOP of a server at a
-  soft limit of 1,024. ``limit_concurrency`` is not used: it answers 503 to requests but
+  soft limit of 1,024. The listen backlog (:data:`ACCEPT_BACKLOG`) bounds each accept
+  burst. ``limit_concurrency`` is not used: it answers 503 to requests but
   still accepts (and holds) every connection, and counts both ports together.
 - :class:`ManagedServer` - stopped the way systemd and ``timeout`` stop a service:
   SIGTERM or SIGINT (to the server alone or to its whole process group) starts the
@@ -43,6 +44,10 @@ log = logging.getLogger("hipexo.serving")
 #: ports full (a dashboard WebSocket costs 3 descriptors: the client's, the gate's to
 #: viser and viser's) leave ~300 descriptors for the runtime, the database and files.
 MAX_CONNECTIONS = 128
+#: The listen backlog, which is also how many connections asyncio accepts in one burst
+#: before any of them is seen by :class:`ShedH11Protocol` (uvicorn's default, 2,048,
+#: accepted a flood into EMFILE before the cap could close one).
+ACCEPT_BACKLOG = 64
 #: A connection must have sent a whole request head within this many seconds.
 HEADER_TIMEOUT_S = 5.0
 #: After the first signal, the stop is forced if it has not ended by then (< 10 s).

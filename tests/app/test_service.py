@@ -250,6 +250,7 @@ def test_estop_latches_through_the_control_socket_during_a_descriptor_flood(
             assert r.returncode == 0, r.stderr
             assert f"E-STOP latched (trial {trial['id']} aborted)" in r.stdout, r.stdout
             took_ms = float(r.stdout.rsplit(" in ", 1)[1].split(" ms")[0])
+            print(f"E-STOP through the control socket under the flood: {took_ms:.1f} ms")
             # The round trip to the latch (generous on a loaded machine; ms measured).
             assert took_ms < 1000, r.stdout
             # The dashboard port still answers meanwhile: the flood is shed per port.
@@ -271,7 +272,7 @@ def test_estop_latches_through_the_control_socket_during_a_descriptor_flood(
         text = srv.log_path.read_text()
         grew = len(text.splitlines()) - log_before
         assert grew < 200, f"the log grew by {grew} lines during the flood"
-        assert text.count("Too many open files") <= 5
+        assert "Too many open files" not in text  # the cap and backlog shed it first
         assert "descriptor limit 1024 (already the hard limit)" in text
         # A second signal forces the stop: E-STOP, children killed, exit status 1.
         assert srv.proc is not None

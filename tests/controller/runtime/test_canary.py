@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import os
 import queue
+import signal
 import threading
 
 import numpy as np
@@ -227,3 +229,22 @@ def test_canary_runs_as_its_own_process() -> None:
     assert 0.0 <= mon.end.spin_share <= 1.0
     r = mon.judge([])
     assert {"p50", "p99", "max"} <= set(r["canary"]["lateness_ms"])
+
+
+def test_a_canary_killed_by_a_group_signal_never_hangs_its_stop() -> None:
+    """Before: ``kill -TERM -- -PGID`` killed the canary inside its stop event's wait,
+    and the server's ``CanaryProcess.stop`` then waited in ``Event.set()`` for good.
+    Now the canary ignores the group's SIGTERM (its owner ends it), and a canary that
+    dies anyway (SIGKILL) leaves no lock for the stop to wait on."""
+    canary = CanaryProcess().start()
+    assert canary.pid is not None
+    os.kill(canary.pid, signal.SIGTERM)
+    threading.Event().wait(0.5)
+    assert canary._proc is not None and canary._proc.is_alive()  # it ignored SIGTERM
+    os.kill(canary.pid, signal.SIGKILL)
+    canary._proc.join(5.0)
+    done = threading.Event()
+    stopper = threading.Thread(target=lambda: (canary.stop(timeout_s=1.0), done.set()))
+    stopper.daemon = True
+    stopper.start()
+    assert done.wait(30.0), "CanaryProcess.stop hung on a killed canary"
