@@ -31,7 +31,7 @@ import socket
 import tempfile
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -115,6 +115,20 @@ def raise_descriptor_limit() -> str:
     return f"descriptor limit {soft}: it could not be raised (hard limit {hard})"
 
 
+@contextlib.contextmanager
+def _address(path: Path) -> Iterator[str]:
+    """``path`` as an AF_UNIX address: those are limited to 107 bytes, so a longer one is
+    reached through an ``O_PATH`` descriptor of its folder (``/proc/self/fd/N/name``)."""
+    if len(os.fsencode(path)) < 100:
+        yield str(path)
+        return
+    fd = os.open(path.parent, os.O_PATH | os.O_DIRECTORY | os.O_CLOEXEC)
+    try:
+        yield f"/proc/self/fd/{fd}/{path.name}"
+    finally:
+        os.close(fd)
+
+
 class ControlSocket:
     """``DIR/hipexo.control``: a datagram socket that answers ``estop`` on its own thread.
 
@@ -128,7 +142,8 @@ class ControlSocket:
         with contextlib.suppress(FileNotFoundError):
             self.path.unlink()
         self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-        self._sock.bind(str(self.path))
+        with _address(self.path) as address:
+            self._sock.bind(address)
         self.path.chmod(0o600)
         self._sock.settimeout(0.2)
         self._closing = threading.Event()
@@ -184,7 +199,8 @@ def send_estop(data_dir: Path, timeout_s: float = 2.0) -> tuple[dict[str, Any], 
         sock.settimeout(timeout_s)
         t0 = time.perf_counter()
         try:
-            sock.sendto(f"estop pid {os.getpid()}".encode(), str(path))
+            with _address(path) as address:
+                sock.sendto(f"estop pid {os.getpid()}".encode(), address)
             data = sock.recv(4096)
         except FileNotFoundError:
             raise NoServer(f"no hipexo server runs on {data_dir} (no {path})") from None

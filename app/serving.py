@@ -135,7 +135,9 @@ class ShedH11Protocol(H11Protocol):
         )
 
     def _no_header(self) -> None:
-        if self.cycle is None and not self.transport.is_closing():
+        # A WebSocket upgrade hands the transport to another protocol before any cycle.
+        upgraded = self.transport.get_protocol() is not self
+        if self.cycle is None and not upgraded and not self.transport.is_closing():
             self._shed.warning(
                 "connections that sent no request within %.0f s are closed", self.header_timeout_s
             )

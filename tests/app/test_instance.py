@@ -128,7 +128,13 @@ def test_the_descriptor_limit_is_raised_to_the_hard_limit() -> None:
     assert int(out[1]) == (hard if hard != resource.RLIM_INFINITY else 1 << 20)
 
 
-def test_the_control_socket_latches_at_once_and_is_the_owners_only(tmp_path: Path) -> None:
+@pytest.mark.parametrize("deep", [False, True], ids=["short", "over-the-AF_UNIX-limit"])
+def test_the_control_socket_latches_at_once_and_is_the_owners_only(
+    tmp_path: Path, deep: bool
+) -> None:
+    if deep:  # a socket address holds 107 bytes; a data dir may be deeper than that
+        tmp_path = tmp_path / ("d" * 120)
+        tmp_path.mkdir()
     pressed: list[str] = []
 
     def estop(who: str) -> int | None:

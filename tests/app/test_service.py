@@ -191,6 +191,7 @@ def test_the_group_signal_of_a_service_manager_ends_an_idle_server_within_10_s(
     with _started(_server(tmp_path, start_new_session=True)) as srv, srv.client() as c:
         wait_until("the runtime", lambda: c.get("/api/status").json()["phase"] == "idle", 240)
         took = _stop_group_and_wait(srv, signal.SIGTERM, group=True)
+    print(f"idle, SIGTERM to the group: every process ended in {took:.1f} s")
     assert took <= STOP_BOUND_S, f"the group's SIGTERM took {took:.1f} s"
     assert "Application shutdown complete" in srv.log_path.read_text()
 
@@ -204,6 +205,7 @@ def test_a_stop_signal_mid_trial_fades_records_and_keeps_the_outcome(
     with _started(_server(tmp_path, start_new_session=True)) as srv, srv.client() as c:
         trial = _start_trial(c, f"STOP-{sig.name}")
         took = _stop_group_and_wait(srv, sig, group=group)
+    print(f"mid-trial, {sig.name} to the {'group' if group else 'server'}: ended in {took:.1f} s")
     assert took <= STOP_BOUND_S, f"{sig.name} mid-trial took {took:.1f} s"
     state, fault = _db_trial(srv.data_dir, trial["id"])
     assert state == "completed", (state, fault)
@@ -288,3 +290,36 @@ def test_estop_latches_through_the_control_socket_during_a_descriptor_flood(
         assert time.monotonic() - t0 <= STOP_BOUND_S
         assert rc == 1, rc
         assert "a second SIGTERM during the stop: forcing the stop" in srv.log_path.read_text()
+
+
+UNIT = Path(__file__).resolve().parents[2] / "configs" / "systemd" / "hipexo.service"
+
+
+def test_the_systemd_unit_stops_the_way_these_tests_stop_the_server(tmp_path: Path) -> None:
+    """The shipped unit signals the whole group (what the tests above send), gives the
+    server longer than its own forced-stop deadline, and starts a valid ``serve``."""
+    import configparser
+    import shlex
+    import shutil
+
+    from app.cli import build_parser
+    from app.serving import STOP_DEADLINE_S
+
+    unit = configparser.ConfigParser(strict=True, interpolation=None)
+    unit.optionxform = str  # type: ignore[assignment,method-assign]
+    unit.read(UNIT)
+    service = unit["Service"]
+    assert service["KillMode"] == "control-group" and service["KillSignal"] == "SIGTERM"
+    assert float(service["TimeoutStopSec"]) > STOP_DEADLINE_S
+    exe, *argv = shlex.split(service["ExecStart"])
+    assert exe.endswith("/hipexo")
+    args = build_parser().parse_args(argv)
+    assert args.command == "serve" and args.data_dir and args.api_port != args.dashboard_port
+    if shutil.which("systemd-analyze"):
+        copy = tmp_path / "hipexo.service"
+        copy.write_text(UNIT.read_text().replace(exe, str(Path(sys.executable).parent / "hipexo")))
+        r = subprocess.run(
+            ["systemd-analyze", "verify", str(copy)], capture_output=True, text=True, timeout=60
+        )
+        said = r.stdout + r.stderr
+        assert r.returncode == 0 and "ignoring" not in said.lower(), said
