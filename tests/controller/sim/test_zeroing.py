@@ -3,7 +3,6 @@ the stereotyped protocol left exactly as it was."""
 
 from __future__ import annotations
 
-import hashlib
 import re
 from dataclasses import replace
 from pathlib import Path
@@ -86,13 +85,18 @@ def test_protocol_switches_zeroing_on_paper_and_off_on_stereotyped(tmp_path: Pat
             load_protocol(str(bad), PROTOCOLS)
 
 
-#: SHA-256 of the stereotyped protocol's first trial (subject 0, case 0) as the
-#: evaluation prepares it, computed with the code before zeroing existed (commit 4d0c77b):
-#: with ``[zeroing]`` off the stereotyped protocol must give exactly those angles.
-STEREOTYPED_FIRST_TRIAL_SHA256 = "93139d8b2a4218f627d6e1084ef6dc840446e92969daf591624b151c4daba847"
+#: The stereotyped protocol's first trial (subject 0, case 0) as the evaluation prepares
+#: it, computed with the code before zeroing existed (commit 4d0c77b; rounded to 1e-10
+#: deg): with ``[zeroing]`` off the stereotyped protocol must give those angles. Compared
+#: to 1e-9 deg, never by hashing float bits: the last bits differ between CPUs and
+#: math-library code paths (a SHA-256 of the bits failed on an AMD EPYC and here alike).
+STEREOTYPED_FIRST_TRIAL = Path(__file__).parent / "data" / "stereotyped_first_trial_hip_deg.npy"
+#: Degrees: far above a last-bit difference (~1e-14 deg at 35 deg), far below any change
+#: a modelling edit makes.
+REPRODUCE_TOL_DEG = 1e-9
 
 
-def test_stereotyped_protocol_is_bit_for_bit_what_it_was() -> None:
+def test_stereotyped_protocol_reproduces_what_it_was() -> None:
     from controller.research.evaluation import _seed_for
 
     proto = load_protocol("paper-stereotyped", PROTOCOLS)
@@ -105,5 +109,6 @@ def test_stereotyped_protocol_is_bit_for_bit_what_it_was() -> None:
         proto.zeroing,
         _seed_for(0, 0, 0, 0x2E),
     )
-    digest = hashlib.sha256(np.ascontiguousarray(rec.hip_deg).tobytes()).hexdigest()
-    assert digest == STEREOTYPED_FIRST_TRIAL_SHA256
+    want = np.load(STEREOTYPED_FIRST_TRIAL)
+    assert rec.hip_deg.shape == want.shape
+    np.testing.assert_allclose(rec.hip_deg, want, rtol=0.0, atol=REPRODUCE_TOL_DEG)
