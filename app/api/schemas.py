@@ -5,10 +5,11 @@ from __future__ import annotations
 import dataclasses
 import enum
 import typing
+import unicodedata
 from datetime import datetime
 from typing import TYPE_CHECKING, Annotated, Any, Literal, Union
 
-from pydantic import BaseModel, ConfigDict, Field, create_model
+from pydantic import BaseModel, ConfigDict, Field, create_model, field_validator
 
 from app.clinic.visits import TrialRow
 from controller.core.config import ClinicConfig
@@ -29,6 +30,13 @@ class SubjectCreate(Strict):
         pattern=r"^[A-Za-z0-9_-]{1,32}$",
         description="pseudonymous code: 1-32 letters, digits, '-' or '_' (never a name)",
     )
+
+    @field_validator("code", mode="before")
+    @classmethod
+    def _nfkc(cls, value: object) -> object:
+        """A full-width or other compatibility form is the code it looks like (Ｐ０１ is
+        P01), so that the store compares it with the codes it holds (409, not 422)."""
+        return unicodedata.normalize("NFKC", value) if isinstance(value, str) else value
 
 
 class SubjectPublic(BaseModel):

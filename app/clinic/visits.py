@@ -379,6 +379,7 @@ class Visits:
             raise crud.InvalidInput(
                 "enter the subject's pseudonymous code first (e.g. S014)", field="code"
             )
+        typed = code
         try:
             code = crud.validate_subject_code(code)
         except crud.InvalidInput:
@@ -388,7 +389,12 @@ class Visits:
                 field="code",
             ) from None
         with self.sessions() as db:
-            subject = crud.get_subject_by_code(db=db, code=code)
+            # p01 or Ｐ０１ asked, P01 stored: the clinician is told, never given a second
+            # patient (nor, silently, one whose code they did not type).
+            like = crud.find_subject_like(db=db, code=code)
+            if like is not None and like.code != typed:
+                raise crud.code_taken(like, typed)
+            subject = like
             created = subject is None
             if subject is None:
                 if not create:

@@ -15,11 +15,12 @@ import hashlib
 import math
 import re
 import struct
+import unicodedata
 from collections.abc import Mapping, Sequence
 from pathlib import PurePosixPath, PureWindowsPath
 from typing import Any
 
-from sqlalchemy import select
+from sqlalchemy import func, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session as OrmSession
 
@@ -134,12 +135,35 @@ def _json_object(value: Mapping[str, Any] | None, field: str) -> dict[str, Any] 
 
 
 def validate_subject_code(code: object) -> str:
-    """``code`` if it is a valid pseudonymous subject code, else :class:`InvalidInput`."""
+    """``code`` in its canonical form (Unicode NFKC: a full-width ``Ｐ０１`` is ``P01``) if
+    it is a valid pseudonymous subject code, else :class:`InvalidInput`."""
+    if isinstance(code, str):
+        code = unicodedata.normalize("NFKC", code)
     if not isinstance(code, str) or not SUBJECT_CODE_RE.fullmatch(code):
         raise InvalidInput(
             "must be 1-32 characters, each a letter, digit, '-' or '_'", field="code"
         )
     return code
+
+
+def subject_code_key(code: str) -> str:
+    """What two codes are compared by: NFKC, then case folded. ``P01``, ``p01`` and
+    ``Ｐ０１`` are one patient, never three (the wrong patient's buffer is not one typo
+    away)."""
+    return unicodedata.normalize("NFKC", code).casefold()
+
+
+def code_taken(existing: Subject, code: str) -> Conflict:
+    """The conflict of ``code`` with the subject ``existing`` that holds it (or its case
+    or width variant), naming the existing code."""
+    if existing.code == code:
+        return Conflict(f"a subject with code {code!r} already exists", field="code")
+    return Conflict(
+        f"a subject with code {existing.code!r} already exists, and {code!r} differs from it "
+        f"only in case or width: codes name one patient whatever their case; open "
+        f"{existing.code!r} or choose another code",
+        field="code",
+    )
 
 
 def _validate_relative_path(path: object) -> str:
@@ -156,17 +180,41 @@ def _validate_relative_path(path: object) -> str:
 
 
 def create_subject(*, db: OrmSession, code: str) -> Subject:
-    """A new subject with the pseudonymous ``code``; a taken code is a :class:`Conflict`."""
+    """A new subject with the pseudonymous ``code``; a code taken already, also one that
+    differs from it only in case or width, is a :class:`Conflict` naming the existing."""
     code = validate_subject_code(code)
-    if get_subject_by_code(db=db, code=code) is not None:
-        raise Conflict(f"a subject with code {code!r} already exists", field="code")
+    existing = find_subject_like(db=db, code=code)
+    if existing is not None:
+        raise code_taken(existing, code)
     subject = Subject(code=code, created_at=utcnow())
     db.add(subject)
     try:
         db.flush()
     except IntegrityError as exc:  # another writer took the code between check and insert
         raise Conflict(f"a subject with code {code!r} already exists", field="code") from exc
+    # Checked again with this writer's insert in (SQLite holds the write lock from the
+    # flush to the commit): two writers racing with P01 and p01 cannot both keep theirs.
+    for other in _subjects_like(db, code):
+        if other.id != subject.id:
+            db.rollback()
+            raise code_taken(other, code)
     return subject
+
+
+def _subjects_like(db: OrmSession, code: str) -> list[Subject]:
+    # Stored codes are ASCII (validated in NFKC form), where SQLite's lower() is casefold.
+    key = subject_code_key(code)
+    return list(db.scalars(select(Subject).where(func.lower(Subject.code) == key)))
+
+
+def find_subject_like(*, db: OrmSession, code: str) -> Subject | None:
+    """The subject whose code equals ``code`` after NFKC and case folding (the exact one
+    first, where a database from before this rule holds several)."""
+    like = _subjects_like(db, code)
+    for s in like:
+        if s.code == code:
+            return s
+    return like[0] if like else None
 
 
 def get_subject(*, db: OrmSession, subject_id: int) -> Subject:

@@ -57,6 +57,20 @@ def test_subject_codes_are_validated_and_unique(client: TestClient) -> None:
     assert [s["code"] for s in client.get("/api/subjects").json()] == ["P_01-a"]
 
 
+def test_a_code_differing_only_in_case_or_width_is_409_naming_the_existing(
+    client: TestClient,
+) -> None:
+    assert client.post("/api/subjects", json={"code": "P01"}).status_code == 201
+    for twin in ("p01", "\uff30\uff10\uff11", "\uff50\uff10\uff11"):  # p01, Ｐ０１, ｐ０１
+        r = client.post("/api/subjects", json={"code": twin})
+        assert r.status_code == 409, (twin, r.status_code, r.text)
+        assert "'P01' already exists" in r.json()["detail"], r.json()
+    # A full-width code no other code resembles is stored as the code it looks like.
+    r = client.post("/api/subjects", json={"code": "\uff31\uff17"})  # Ｑ７
+    assert r.status_code == 201 and r.json()["code"] == "Q7"
+    assert [s["code"] for s in client.get("/api/subjects").json()] == ["P01", "Q7"]
+
+
 def test_unknown_ids_are_404_and_bad_trial_bodies_name_the_field(client: TestClient) -> None:
     for url in (
         "/api/subjects/99",

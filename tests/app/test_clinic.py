@@ -141,6 +141,19 @@ def test_empty_and_invalid_codes_are_refused_with_a_sentence_about_the_code(
 
 
 # --- visits -------------------------------------------------------------------------------
+def test_one_patient_one_code_whatever_its_case_or_width(visits: Visits) -> None:
+    made = visits.subject_by_code("S1", create=True)
+    for twin in ("s1", "\uff33\uff11"):  # s1, Ｓ１
+        with pytest.raises(crud.Conflict, match="'S1' already exists") as err:
+            visits.subject_by_code(twin, create=True)
+        assert err.value.field == "code"
+        with pytest.raises(crud.Conflict, match="'S1' already exists"):
+            visits.subject_by_code(twin)
+    assert visits.subject_by_code("S1") == {**made, "created": False}
+    with visits.sessions() as db:
+        assert [s.code for s in crud.list_subjects(db=db)] == ["S1"]
+
+
 def test_close_is_refused_while_a_trial_of_the_visit_runs(
     visits: Visits, factory: sessionmaker[Session], runtime: FakeRuntime
 ) -> None:
