@@ -64,6 +64,9 @@ from controller.runtime.workers import parent_alive
 
 FloatArray = NDArray[np.float64]
 SIDES = ("left", "right")
+#: Messages taken from the adaptation queue per tick: one per side. A backlog (an
+#: adaptation process continued after a stall) is spread over ticks.
+UPDATES_PER_TICK = 2
 
 
 class EventSource(Protocol):
@@ -258,6 +261,9 @@ class ControlLoop:
         self.updates = 0
         self.rejected_updates = 0
         self.dropped_jobs = 0
+        #: Updates dropped as older than ``[adaptation] max_update_age_s``.
+        self.stale_updates = 0
+        self.max_update_age_s = cfg.adaptation.max_update_age_s
         self.fault: str | None = None
         self.fault_kind: FaultKind | None = None
 
@@ -492,14 +498,26 @@ class ControlLoop:
             self.dropped_jobs += 1
 
     def _swap_weights(self, now_s: float) -> None:
+        """At most :data:`UPDATES_PER_TICK` messages from the adaptation queue per tick
+        (the backlog of a stalled adaptation process is spread over ticks, never taken in
+        one), each older than ``[adaptation] max_update_age_s`` dropped and counted."""
         if self.adapt_results is None:
             return
-        while True:
+        for _ in range(UPDATES_PER_TICK):
             try:
                 res = self.adapt_results.get_nowait()
             except queue.Empty:
                 return
             if not isinstance(res, HeadUpdate):
+                continue
+            if now_s - res.t_trigger_s > self.max_update_age_s:
+                self.stale_updates += 1
+                if self.stale_updates == 1:
+                    self._log(
+                        "warning",
+                        f"{SIDES[res.side]}: dropped an update older than "
+                        f"{self.max_update_age_s:g} s (adaptation was behind)",
+                    )
                 continue
             self._apply_update(res, now_s)
 
@@ -544,10 +562,17 @@ class ControlLoop:
         if self.recorder is not None:
             self.recorder.record(message.TOPIC, message.payload(), log_time_ns)
 
-    def fault_from_outside(self, why: str, kind: FaultKind = FaultKind.RUNAWAY) -> None:
-        """Another thread (the runaway guard) ends the loop: torque latched at zero, the
-        loop ends at its next tick with ``why`` as its fault."""
-        self._set_fault(kind, why)
+    def fault_from_outside(
+        self, why: str, kind: FaultKind = FaultKind.RUNAWAY, *, fade: bool = False
+    ) -> None:
+        """Another thread (the runaway guard, the supervisor's watch) ends the loop at its
+        next tick with ``why`` as its fault: torque latched at zero, or (``fade``: the
+        exoskeleton itself is fine) faded at the slew limit as a Stop does."""
+        if not fade:
+            self._set_fault(kind, why)
+        elif self.fault is None:
+            self.fault, self.fault_kind = why, kind
+            self._log("error", f"fault: {why}; torque fades to zero")
 
     def _set_fault(self, kind: FaultKind, why: str) -> None:
         for g in self.torque:
@@ -766,6 +791,7 @@ class ControlLoop:
             "missed_deadlines": self.stats.missed,
             **self.stats.recent(),
             "updates": self.updates,
+            "stale_updates": self.stale_updates,
         }
 
     def summary(self) -> TrialSummary:
@@ -794,6 +820,8 @@ class ControlLoop:
                 "updates": self.updates,
                 "rejected": self.rejected_updates,
                 "dropped_jobs": self.dropped_jobs,
+                "stale_dropped": self.stale_updates,
+                "max_update_age_s": self.max_update_age_s,
                 "latency_ms": st["latency_ms"],
             },
             "heel_strikes": {SIDES[s]: self.strike_count[s] for s in range(2)},

@@ -65,6 +65,11 @@ class ControlConfig:
     #: ``faulted`` with ``controller_stall``; a controller process that has not answered
     #: the runtime's heartbeat for this long is killed (``controller_hung``).
     stall_fault_s: float = 0.25
+    #: The runtime (the server, ``hipexo trial``) beats the controller process every
+    #: 50 ms; silent longer than this (a stopped or hung server: no Stop, no E-STOP from
+    #: its API or page) the controller fades the torque to zero and ends the trial
+    #: ``faulted`` with ``supervisor_lost``.
+    supervisor_timeout_s: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -108,6 +113,10 @@ class AdaptationConfig:
     #: The gate's floor (%): the paper's rmse_low_pct, below which a bin is not replayed.
     gate_floor_pct: float = 2.5
     seed: int = 0
+    #: A head update older than this when it reaches the loop (from the moment its job
+    #: left the loop) is dropped and counted: after an adaptation stall the backlog is
+    #: weights for gait that has passed.
+    max_update_age_s: float = 2.0
 
 
 @dataclass(frozen=True)
@@ -469,6 +478,11 @@ def validate(cfg: Config) -> None:
         raise ConfigError(
             f"adaptation.gate_floor_pct must be in (0, rmse_high_pct), got {ad.gate_floor_pct}"
         )
+    if not (math.isfinite(ad.max_update_age_s) and 0.1 <= ad.max_update_age_s <= 60.0):
+        raise ConfigError(
+            "adaptation.max_update_age_s must be in [0.1, 60] s (an update's age when it "
+            f"reaches the loop), got {ad.max_update_age_s}"
+        )
     if ad.replay_k < 0 or ad.trigger_every_heel_strikes < 1 or ad.cycles_per_update < 1:
         raise ConfigError("adaptation.replay_k >= 0, trigger and cycles_per_update >= 1")
     if ad.grid_pc <= 0 or ad.grid_duration_s <= 0:
@@ -505,6 +519,12 @@ def _validate_stalls(c: ControlConfig) -> None:
         raise ConfigError(
             "control.stall_fault_s must be longer than control.motor_watchdog_s "
             f"({c.motor_watchdog_s} s) and at most 10 s, got {c.stall_fault_s}"
+        )
+    beat_s = 0.05  # the runtime's beat (controller.runtime.runtime.SUPERVISE_PERIOD_S)
+    if not (math.isfinite(c.supervisor_timeout_s) and 3 * beat_s <= c.supervisor_timeout_s <= 10.0):
+        raise ConfigError(
+            f"control.supervisor_timeout_s must be in [{3 * beat_s:g}, 10] s (at least three "
+            f"of the runtime's {beat_s * 1e3:.0f} ms beats), got {c.supervisor_timeout_s}"
         )
 
 

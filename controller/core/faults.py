@@ -34,6 +34,9 @@ class FaultKind(enum.StrEnum):
     RUNAWAY = "runaway"
     #: The controller process stopped answering and was killed.
     CONTROLLER_HUNG = "controller_hung"
+    #: The controller's supervisor (the server, ``hipexo trial``) stopped beating for
+    #: longer than ``[control] supervisor_timeout_s``: torque faded, the trial ended.
+    SUPERVISOR_LOST = "supervisor_lost"
     #: The controller process exited by itself.
     CONTROLLER_EXITED = "controller_exited"
     #: The adaptation process exited (it is started again; the trial goes on).

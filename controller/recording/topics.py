@@ -169,6 +169,9 @@ class LoopStats(Message):
     jitter_p99_ms: float | None = doc("99th percentile of the period's jitter, ms.", optional=True)
     updates: int | None = doc("Online updates applied so far.", optional=True)
     recorder_dropped: int | None = doc("Messages the recorder dropped so far.", optional=True)
+    stale_updates: int | None = doc(
+        "Online updates dropped so far, older than [adaptation] max_update_age_s.", optional=True
+    )
 
 
 @dataclass(slots=True)

@@ -12,6 +12,12 @@ imported here: simulation is only a bus address and a flag that truth frames exi
 shared double every :data:`HEARTBEAT_PERIOD_S` (a thread of its own), and the loop writes
 each tick's time into another: the runtime tells a stopped or hung process (SIGSTOP, a
 deadlock) from a busy one within a few beats, and kills it.
+
+**The supervisor's beat.** The other way round, the runtime writes its own time into a
+shared double every 50 ms; while a trial runs, :func:`watch_supervisor` reads it. A
+supervisor silent for longer than ``[control] supervisor_timeout_s`` (a server stopped
+with SIGSTOP, or hung: its Stop, its E-STOP and its page unreachable) ends the trial:
+torque faded to zero at the slew limit, the fault ``supervisor_lost``.
 """
 
 from __future__ import annotations
@@ -70,6 +76,8 @@ SIDES = ("left", "right")
 THREAD_STACK_BYTES = 2 * 1024 * 1024
 #: How often the controller process proves to the runtime that it runs.
 HEARTBEAT_PERIOD_S = 0.05
+#: How often the supervisor's beat is looked at during a trial.
+SUPERVISOR_CHECK_S = 0.05
 
 
 def start_heartbeat(beat: Any, period_s: float = HEARTBEAT_PERIOD_S) -> threading.Thread:
@@ -135,7 +143,10 @@ def serve_controller(
     estop: Flag,
     parent_pid: int,
     tick_clock: Any | None = None,
+    supervisor: Any | None = None,
 ) -> None:
+    """Serve trials until :class:`Shutdown` (or the parent's death). ``supervisor``: the
+    shared double the runtime beats (None: not watched)."""
     t0 = time.monotonic()
     models = load_estimators(cfg)
     profiles = TorqueProfiles.load(cfg.resolve(cfg.paths.torque_profiles_dir), torque_limit_nm(cfg))
@@ -177,6 +188,7 @@ def serve_controller(
                 parent_pid,
                 tick_clock,
                 keeper=keeper,
+                supervisor=supervisor,
             )
             summary["loop"]["scheduling"] = scheduling_now(scheduling)
             summary["start"]["scheduling"] = scheduling.line()
@@ -210,9 +222,11 @@ def run_plan(
     tick_clock: Any | None = None,
     *,
     keeper: BusKeeper | None = None,
+    supervisor: Any | None = None,
 ) -> TrialSummary:
     """One trial on this process's warm models; the summary. ``keeper``: the bus kept
-    between trials (None: open and close the bus for this trial)."""
+    between trials (None: open and close the bus for this trial); ``supervisor``: the
+    runtime's beat (None: not watched)."""
     plan = cmd.plan
     if plan.bus is None:
         raise ValueError("the trial's plan names no bus (the runtime sets it)")
@@ -258,7 +272,7 @@ def run_plan(
             tick_clock=tick_clock,
         )
         summary, stats, sealed = _run_loop(
-            cfg, loop, exo, recorder, stop, estop, keeper, timing, t_begin, after_stop
+            cfg, loop, exo, recorder, stop, estop, keeper, timing, t_begin, after_stop, supervisor
         )
     finally:
         if keeper is None:
@@ -362,6 +376,7 @@ def _run_loop(
     timing: dict[str, float],
     t_begin: float,
     after_stop: Callable[[], None],
+    supervisor: Any | None = None,
 ) -> tuple[TrialSummary, RecordingStats, str | None]:
     """Enable the motors and run ``loop`` to its end (or, e-stopped before it began, not
     at all); the loop's summary and the closed recording's stats. ``timing`` gets the
@@ -371,6 +386,13 @@ def _run_loop(
     threading.Thread(
         target=_relay_estop, args=(estop, exo, done), name="estop", daemon=True
     ).start()
+    if supervisor is not None:
+        threading.Thread(
+            target=watch_supervisor,
+            args=(supervisor, cfg.control.supervisor_timeout_s, loop, done),
+            name="supervisor-watch",
+            daemon=True,
+        ).start()
     try:
         if not estop.is_set():
             timing["ready_to_enable_ms"] = round((time.monotonic() - t_begin) * 1e3, 1)
@@ -557,6 +579,38 @@ def _relay_estop(estop: Flag, exo: CanExoskeleton, done: threading.Event) -> Non
         if estop.wait(0.05):
             exo.estop()
             return
+
+
+def watch_supervisor(
+    beat: Any, timeout_s: float, loop: ControlLoop, done: threading.Event
+) -> float | None:
+    """Until ``done``: a supervisor whose beat (``beat.value``, its ``time.monotonic()``)
+    is older than ``timeout_s`` ends the trial ``supervisor_lost``, its torque faded to
+    zero; how long it had been silent (None: it never was).
+
+    A watch that was itself held up (a host stall stops every process) judges only after
+    the supervisor has had a beat's time to answer: a stalled host is the stall checks'
+    business, not a lost server."""
+    last = time.monotonic()
+    judge_from = last
+    while not done.wait(SUPERVISOR_CHECK_S):
+        now = time.monotonic()
+        if now - last > 3 * SUPERVISOR_CHECK_S:
+            judge_from = now + 2 * SUPERVISOR_CHECK_S
+        last = now
+        silent_s = now - float(beat.value)
+        if now < judge_from or silent_s <= timeout_s:
+            continue
+        loop.fault_from_outside(
+            f"supervisor_lost: the server stopped answering (silent for {silent_s * 1e3:.0f} "
+            f"ms, over [control] supervisor_timeout_s = {timeout_s:g} s): its Stop and "
+            "E-STOP could not be reached, so the torque was faded to zero",
+            FaultKind.SUPERVISOR_LOST,
+            fade=True,
+        )
+        log.error("the supervisor has been silent for %.0f ms: trial ended", silent_s * 1e3)
+        return silent_s
+    return None
 
 
 def _plan_json(plan: TrialPlan) -> dict[str, Any]:

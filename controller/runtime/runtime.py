@@ -41,6 +41,9 @@ its recording recovered, and a fresh controller is started. The flags the runtim
 with its controllers (stop, E-STOP) take no lock either, so a process stopped or killed in
 the middle of reading one can never block a Stop or an E-STOP. Stop answers within
 :data:`STOP_TIMEOUT_S` plus the kill; a start gives up after :data:`START_TIMEOUT_S`.
+The other way round, the runtime beats its controller (a thread of its own, every 50 ms):
+a controller whose supervisor has been silent for ``[control] supervisor_timeout_s`` (this
+process stopped or hung) fades its trial's torque to zero and ends it ``supervisor_lost``.
 
 **Watchdog trips.** Each motor watchdog trip (reported by the simulated motors; inferred
 from the loop's gaps on a real bus) is counted in ``summary["device"]["watchdog_trips"]``
@@ -256,6 +259,7 @@ def _controller_main(
     parent_pid: int,
     beat: Any,
     tick: Any,
+    supervisor: Any = None,
 ) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the runtime decides when we stop
     from controller.runtime.controller_process import (
@@ -269,7 +273,17 @@ def _controller_main(
     threading.stack_size(THREAD_STACK_BYTES)
     start_heartbeat(beat)
     serve_controller(
-        cfg, commands, events, jobs, results, telemetry, stop, estop, parent_pid, tick_clock=tick
+        cfg,
+        commands,
+        events,
+        jobs,
+        results,
+        telemetry,
+        stop,
+        estop,
+        parent_pid,
+        tick_clock=tick,
+        supervisor=supervisor,
     )
 
 
@@ -345,6 +359,10 @@ class Runtime:
         # Created once, shared by every warm controller process this runtime starts.
         self._estop = SharedFlag(ctx_)
         self._stop = SharedFlag(ctx_)
+        #: This runtime's beat, watched by its controllers during a trial (see
+        #: :meth:`_beat_controller`): written from the start, so a first trial never
+        #: reads a beat of zero.
+        self._supervisor_beat: Any = ctx_.RawValue("d", time.monotonic())
         # The controller's adaptation queues: new with each controller process; the
         # relay threads forward them to whichever adaptation process is current.
         self._relay = AdaptationRelay(ctx_, self._closing, self._on_snapshot)
@@ -389,6 +407,7 @@ class Runtime:
             (lambda: relay_canary(self._closing, self._canary_now), "runtime-canary"),
             (self._supervise, "runtime-supervise"),
             (self._heartbeat, "runtime-heartbeat"),
+            (self._beat_controller, "runtime-beat"),
         ):
             t = threading.Thread(target=target, name=name, daemon=True)
             t.start()
@@ -451,6 +470,7 @@ class Runtime:
                 os.getpid(),
                 beat.value,
                 tick,
+                self._supervisor_beat,
             ),
             "hipexo-controller",
         ).start()
@@ -1059,6 +1079,16 @@ class Runtime:
             if silent_s > hung_after_s:
                 why = f"the controller process did not answer for {silent_s * 1e3:.0f} ms"
                 self._kill_hung(proc, why)
+
+    def _beat_controller(self) -> None:
+        """Prove to the controller that its supervisor runs: ``time.monotonic()`` into
+        the shared double every :data:`SUPERVISE_PERIOD_S`, on a thread that does nothing
+        else (a slow query never delays a beat). A stopped or hung runtime stops beating,
+        and the controller ends its trial (``[control] supervisor_timeout_s``)."""
+        while True:
+            self._supervisor_beat.value = time.monotonic()
+            if self._closing.wait(SUPERVISE_PERIOD_S):
+                return
 
     def _on_snapshot(self, reply: SnapshotReply) -> None:
         """The adaptation state's latest snapshot: what a restarted adaptation resumes

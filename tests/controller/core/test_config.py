@@ -15,6 +15,8 @@ def test_shipped_config_loads_with_paper_values() -> None:
     assert cfg.adaptation.replay_k == 4
     assert cfg.adaptation.trigger_every_heel_strikes == 3
     assert cfg.control.rate_hz == 100.0
+    assert cfg.control.supervisor_timeout_s == 0.5
+    assert cfg.adaptation.max_update_age_s == 2.0
 
 
 @pytest.mark.parametrize(
@@ -26,6 +28,9 @@ def test_shipped_config_loads_with_paper_values() -> None:
         ("[adaptation]\nreplay_k = 'four'\n", "must be an integer"),
         ("[adaptation]\nmethod = 'magic'\n", "no_replay"),
         ("device = [\n", "not valid TOML"),
+        ("[control]\nsupervisor_timeout_s = 0.01\n", "control.supervisor_timeout_s must be in"),
+        ("[control]\nsupervisor_timeout_s = nan\n", "control.supervisor_timeout_s must be in"),
+        ("[adaptation]\nmax_update_age_s = 0\n", "adaptation.max_update_age_s must be in"),
     ],
 )
 def test_bad_config_is_refused_with_the_key(tmp_path: Path, text: str, needle: str) -> None:

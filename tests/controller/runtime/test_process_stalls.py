@@ -230,3 +230,34 @@ def test_a_stopped_adaptation_process_never_holds_the_loop(
     assert result.summary["adaptation"]["updates"] >= 1  # it went on once continued
     _, cmd, _ = _commands(Path(plan.out))
     assert np.abs(cmd).max() > 1.0
+
+
+def test_a_long_adaptation_stall_leaves_the_loop_alone_and_its_stale_updates_are_dropped(
+    runtime: Runtime, tmp_path: Path
+) -> None:
+    """SIGSTOP of the adaptation process for 10 s, then SIGCONT: the backlog it then
+    answers is older than ``[adaptation] max_update_age_s``: dropped and counted (summary
+    and recording), never applied, and the loop takes at most one message per side and
+    tick, so the burst never reaches its deadlines."""
+    max_age_s = runtime.cfg.adaptation.max_update_age_s
+    _ready(runtime)
+    plan = _start(runtime, tmp_path)
+    time.sleep(3.0)
+    _pause(_pid(runtime, "adaptation"), 10.0)
+    time.sleep(5.0)
+    assert runtime.wait(0.0) is None
+    result = runtime.stop()
+    assert result.state is TrialState.COMPLETED, result.fault
+    adaptation = result.summary["adaptation"]
+    assert adaptation["stale_dropped"] >= 1, adaptation
+    assert adaptation["max_update_age_s"] == max_age_s
+    # Every update applied was younger than the bound (latency: trigger to weights in use).
+    assert adaptation["latency_ms"]["max"] <= max_age_s * 1e3 + 20.0, adaptation
+    stalls = result.summary["loop"]["stalls"]
+    assert stalls["count"] == 0 or stalls["longest_ms"] < STALL_FAULT_S * 1e3, stalls
+    stats = read_recording(Path(plan.out))["/loop/stats"]
+    assert max(m.get("stale_updates") or 0 for _, m in stats) >= 1
+    assert all(
+        m["latency_ms"] <= max_age_s * 1e3 + 20.0
+        for _, m in read_recording(Path(plan.out))["/adaptation/update"]
+    )
