@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-TOKEN = "bench-token-0123456789"
+TOKEN = "bench-token-0123456789-abcdefghijklmnop"
 
 
 def _free_port() -> int:

@@ -142,6 +142,24 @@ class TokenError(ConfigError):
 
 #: Where the token lives when ``HIPEXO_TOKEN`` is not set.
 TOKEN_FILE = "hipexo.token"
+#: The shortest token a server starts with: 32 characters of a URL-safe alphabet are
+#: 192 bits, of hexadecimal 128 (``HIPEXO_TOKEN=a`` would be guessed at once).
+MIN_TOKEN_CHARS = 32
+#: Fewer distinct characters than this is no random token (``aaaa...``).
+MIN_TOKEN_DISTINCT = 8
+_MAKE_TOKEN = "python3 -c 'import secrets; print(secrets.token_urlsafe(32))'"
+
+
+def _strong(token: str, where: str) -> str:
+    """``token`` if it is long and varied enough to guess only by luck (at least 128
+    bits); else :class:`TokenError` naming ``where`` it came from and how to make one."""
+    if len(token) < MIN_TOKEN_CHARS or len(set(token)) < MIN_TOKEN_DISTINCT:
+        raise TokenError(
+            f"the token {where} is too weak ({len(token)} characters, {len(set(token))} "
+            f"distinct): a token needs at least {MIN_TOKEN_CHARS} characters and "
+            f"{MIN_TOKEN_DISTINCT} distinct ones (128 bits or more), e.g. {_MAKE_TOKEN}"
+        )
+    return token
 
 
 def load_or_create_token(data_dir: Path) -> str:
@@ -161,7 +179,7 @@ def load_or_create_token(data_dir: Path) -> str:
                 "print(secrets.token_urlsafe(32))') or unset it to use the token file "
                 f"{data_dir / TOKEN_FILE}"
             )
-        return env.strip()
+        return _strong(env.strip(), "in HIPEXO_TOKEN")
     path = data_dir / TOKEN_FILE
     if path.exists():
         path.chmod(FILE_MODE)
@@ -172,7 +190,7 @@ def load_or_create_token(data_dir: Path) -> str:
                 "writing it?), and an empty token would let anyone in: delete the file to "
                 "have a new token created at the next start, or write a token into it"
             )
-        return token
+        return _strong(token, f"in {path}")
     return _create_token_file(path)
 
 

@@ -15,7 +15,7 @@ from typing import Any
 import httpx
 import pytest
 
-TOKEN = "test-token-0123456789"
+TOKEN = "test-token-0123456789-abcdefghijklmnop"
 
 
 def database_urls() -> list[str]:

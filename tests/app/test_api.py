@@ -139,8 +139,8 @@ def test_generated_token_is_owner_only_and_stable(
     mode = stat.S_IMODE(os.stat(tmp_path / "hipexo.token").st_mode)
     assert mode == 0o600 and len(t1) >= 32
     assert load_or_create_token(tmp_path) == t1
-    monkeypatch.setenv("HIPEXO_TOKEN", "from-env")
-    assert load_or_create_token(tmp_path) == "from-env"
+    monkeypatch.setenv("HIPEXO_TOKEN", "from-env-0123456789-abcdefghijklmn")
+    assert load_or_create_token(tmp_path) == "from-env-0123456789-abcdefghijklmn"
 
 
 def test_openapi_documents_every_status_and_media_type(client: TestClient) -> None:

@@ -41,6 +41,22 @@ def test_blank_hipexo_token_refuses_to_start(tmp_path: Path, blank: str) -> None
     assert "Traceback" not in done.stderr and "API:" not in done.stdout
 
 
+@pytest.mark.parametrize("weak", ["a", "short-token-123", "a" * 40, "0123456" * 5])
+def test_a_weak_hipexo_token_refuses_to_start_with_a_sentence(tmp_path: Path, weak: str) -> None:
+    done = _serve(tmp_path / "data", weak)
+    assert done.returncode == 2, done.stderr
+    assert "the token in HIPEXO_TOKEN is too weak" in done.stderr
+    assert "at least 32 characters" in done.stderr
+    assert "Traceback" not in done.stderr and "API:" not in done.stdout
+
+
+def test_a_weak_token_file_is_refused(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv("HIPEXO_TOKEN", raising=False)
+    (tmp_path / "hipexo.token").write_text("hunter2\n")
+    with pytest.raises(TokenError, match="hipexo.token is too weak"):
+        load_or_create_token(tmp_path)
+
+
 def test_empty_token_file_refuses_to_start(tmp_path: Path) -> None:
     data = tmp_path / "data"
     data.mkdir()
@@ -96,8 +112,8 @@ def test_token_file_is_atomic_and_owner_only(tmp_path: Path) -> None:
 
 
 def test_env_token_wins_and_is_stripped(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setenv("HIPEXO_TOKEN", "  from-env-token  ")
-    assert load_or_create_token(tmp_path) == "from-env-token"
+    monkeypatch.setenv("HIPEXO_TOKEN", "  from-env-token-0123456789-abcdefgh  ")
+    assert load_or_create_token(tmp_path) == "from-env-token-0123456789-abcdefgh"
     assert not (tmp_path / "hipexo.token").exists()
 
 
