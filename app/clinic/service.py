@@ -26,6 +26,7 @@ from controller.control.safety import torque_limit_nm
 from controller.core.messages import TrialState
 from controller.core.spec import TrialSpec, TrialSpecError
 from controller.core.tables import HeelStrikeSource
+from controller.hardware.bringup import MAX_CHECK_DURATION_S, MIN_CHECK_DURATION_S
 
 __all__ = ["Clinic", "DatabaseUnavailable", "InsufficientStorage", "RuntimeUnavailable"]
 
@@ -347,8 +348,12 @@ class Clinic(Visits):
             raise crud.InvalidInput(
                 f"must be non-zero and at most 2 N·m in size, got {torque_nm}", field="torque_nm"
             )
-        if not 0 < duration_s <= 0.5:
-            raise crud.InvalidInput(f"must be in (0, 0.5] s, got {duration_s}", field="duration_s")
+        if not MIN_CHECK_DURATION_S <= duration_s <= MAX_CHECK_DURATION_S:
+            raise crud.InvalidInput(
+                f"must be in [{MIN_CHECK_DURATION_S}, {MAX_CHECK_DURATION_S}] s (ten ticks at "
+                f"least: a shorter pulse cannot move the hip), got {duration_s}",
+                field="duration_s",
+            )
         limit = torque_limit_nm(self.supervisor.cfg)
         if abs(torque_nm) > limit:
             raise crud.InvalidInput(

@@ -59,6 +59,10 @@ OPEN_TIMEOUT_S: Final = 10.0
 #: Largest pulse of the direction check.
 MAX_CHECK_TORQUE_NM: Final = 2.0
 MAX_CHECK_DURATION_S: Final = 0.5
+#: Shortest pulse: ten ticks at 100 Hz. The guard fades the torque in over 0.2 s, so a
+#: shorter pulse never reaches half its torque, and under a tick it is no pulse at all
+#: (``duration_s: 1e-300`` was accepted once). A physical floor, not a preference.
+MIN_CHECK_DURATION_S: Final = 0.1
 #: Smallest hip motion (deg) that counts as a movement in the direction check; the
 #: encoder resolves 0.02 deg, a relaxed leg moves degrees under the pulse.
 MIN_MOTION_DEG: Final = 0.5
@@ -335,9 +339,12 @@ def direction_check(
             f"direction check torque must be non-zero and at most {MAX_CHECK_TORQUE_NM} N·m "
             f"in magnitude, got {torque_nm}"
         )
-    if not (math.isfinite(duration_s) and 0.0 < duration_s <= MAX_CHECK_DURATION_S):
+    if not (
+        math.isfinite(duration_s) and MIN_CHECK_DURATION_S <= duration_s <= MAX_CHECK_DURATION_S
+    ):
         raise ValueError(
-            f"direction check duration must be in (0, {MAX_CHECK_DURATION_S}] s, got {duration_s}"
+            f"direction check duration must be in [{MIN_CHECK_DURATION_S}, "
+            f"{MAX_CHECK_DURATION_S}] s, got {duration_s}"
         )
     limit = torque_limit_nm(cfg)
     if abs(torque_nm) > limit:

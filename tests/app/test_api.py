@@ -71,6 +71,17 @@ def test_a_code_differing_only_in_case_or_width_is_409_naming_the_existing(
     assert [s["code"] for s in client.get("/api/subjects").json()] == ["P01", "Q7"]
 
 
+def test_a_direction_check_below_the_physical_floor_is_422(client: TestClient) -> None:
+    sid = client.post("/api/subjects", json={"code": "DIR-1"}).json()["id"]
+    sess = client.post(f"/api/subjects/{sid}/sessions", json={}).json()["id"]
+    for tiny in (1e-300, 0.05, 0.0):
+        r = client.post(
+            f"/api/sessions/{sess}/direction-check", json={"side": "left", "duration_s": tiny}
+        )
+        assert r.status_code == 422, (tiny, r.status_code, r.text)
+        assert "duration_s" in r.json()["detail"], r.json()
+
+
 def test_unknown_ids_are_404_and_bad_trial_bodies_name_the_field(client: TestClient) -> None:
     for url in (
         "/api/subjects/99",

@@ -28,6 +28,7 @@ from app.db.models import Trial
 from controller.core.config import ClinicConfig
 from controller.core.messages import TrialState
 from controller.core.tasks import Task
+from controller.hardware.bringup import MAX_CHECK_DURATION_S, MIN_CHECK_DURATION_S
 
 
 def label_phase_rmse(t: Trial) -> float | None:
@@ -81,7 +82,12 @@ class DirectionCheck(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
     side: Literal["left", "right"]
     torque_nm: float = Field(default=1.5, ge=-2.0, le=2.0)
-    duration_s: float = Field(default=0.4, gt=0.0, le=0.5)
+    duration_s: float = Field(
+        default=0.4,
+        ge=MIN_CHECK_DURATION_S,
+        le=MAX_CHECK_DURATION_S,
+        description="pulse length: ten ticks at least (a shorter pulse cannot move the hip)",
+    )
 
 
 class EStopAnswer(BaseModel):

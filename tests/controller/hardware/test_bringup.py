@@ -213,7 +213,9 @@ def test_direction_check_reports_a_motor_that_does_not_move(make_rig: MakeRig) -
     [
         ({"torque_nm": 2.5}, "at most 2.0 N·m"),
         ({"torque_nm": 0.0}, "non-zero"),
-        ({"duration_s": 0.6}, "(0, 0.5] s"),
+        ({"duration_s": 0.6}, "[0.1, 0.5] s"),
+        ({"duration_s": 1e-300}, "[0.1, 0.5] s"),
+        ({"duration_s": 0.05}, "[0.1, 0.5] s"),
         ({"torque_nm": math.nan}, "at most 2.0 N·m"),
     ],
 )
