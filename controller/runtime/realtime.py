@@ -350,6 +350,12 @@ def lift_workers(priority: int) -> int:
     return lifted
 
 
+#: A quiet loop whose thread ran at least this share of the quiet time is spinning (a
+#: stopped one ran microseconds; a spinning one at normal priority on a shared core
+#: still gets far more than a tenth).
+RUNAWAY_CPU_SHARE = 0.1
+
+
 class RunawayGuard:
     """Ends a loop that has not slept for longer than ``limit_s`` (module doc).
 
@@ -360,6 +366,12 @@ class RunawayGuard:
     loop), demotes the loop's thread, and if :meth:`stop` is not called within
     ``grace_s``, calls ``on_stuck`` (default: end the process, exit status 70).
     It also measures the loop thread's share of its core (``cpu_share``).
+
+    A loop that has not slept is a runaway only if it *ran*: the loop thread's CPU time
+    since its last sleep (its own thread clock, read from the guard's thread) must be at
+    least :data:`RUNAWAY_CPU_SHARE` of the quiet time. A process stopped with SIGSTOP
+    (or a thread blocked in a call) used none; it is the stall checks' business, never
+    named ``runaway`` (a 2 s SIGSTOP once was).
     """
 
     def __init__(
@@ -385,12 +397,25 @@ class RunawayGuard:
         # not inherit it: apply_for's threads start at normal priority).
         self._above = os.sched_getparam(0).sched_priority if policy_of(0) == os.SCHED_FIFO else None
         self._cpu0 = time.thread_time()
+        self._cpu_clock = time.pthread_getcpuclockid(threading.get_ident())
+        self._cpu_at_sleep = self._cpu0
+        #: Quiet spells past the limit in which the loop did not run (stopped, blocked).
+        self.stopped_spells = 0
         self._t0 = clock()
         self._cpu_s: float | None = None
         self._thread: threading.Thread | None = None
 
     def slept(self) -> None:
+        """Called by the loop's thread each time it gave up its core."""
         self._last_sleep = self.clock()
+        self._cpu_at_sleep = time.thread_time()
+
+    def _loop_ran_s(self) -> float:
+        """CPU seconds the loop thread has used since its last sleep."""
+        try:
+            return time.clock_gettime(self._cpu_clock) - self._cpu_at_sleep
+        except OSError:  # the thread is gone: it is not spinning
+            return 0.0
 
     def start(self) -> RunawayGuard:
         self._thread = threading.Thread(target=self._watch, name="runaway-guard", daemon=True)
@@ -403,6 +428,11 @@ class RunawayGuard:
         while not self._done.wait(self.limit_s / 4):
             quiet = self.clock() - self._last_sleep
             if quiet <= self.limit_s:
+                continue
+            if self._loop_ran_s() < RUNAWAY_CPU_SHARE * quiet:
+                self.stopped_spells += 1  # stopped or blocked, not spinning
+                self._last_sleep = self.clock()  # judged again a whole limit from now
+                self._cpu_at_sleep = time.clock_gettime(self._cpu_clock)
                 continue
             self.tripped = f"runaway: the loop did not sleep for {quiet:.2f} s"
             demote(self._tid)
@@ -422,6 +452,7 @@ class RunawayGuard:
             "cpu_share": round(cpu / wall, 4) if cpu is not None else None,
             "limit_s": self.limit_s,
             "tripped": self.tripped,
+            "stopped_spells": self.stopped_spells,
             "rt_throttling": rt_throttling(),
         }
 

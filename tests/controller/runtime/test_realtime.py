@@ -7,6 +7,7 @@ import ctypes
 import json
 import os
 import resource
+import signal
 import subprocess
 import sys
 import threading
@@ -143,6 +144,34 @@ def test_guard_trips_on_a_loop_that_never_sleeps() -> None:
     assert report["cpu_share"] is not None and 0 < report["cpu_share"] <= 1.05
 
 
+def test_a_loop_that_is_stopped_not_spinning_is_never_a_runaway() -> None:
+    """The loop's thread blocked (as a SIGSTOPped process is: no CPU used) for six times
+    the limit: no trip; then spinning for as long, a trip."""
+    tripped: list[str] = []
+    stuck = threading.Event()
+    done = threading.Event()
+    out: dict[str, Any] = {}
+
+    def loop() -> None:
+        guard = RunawayGuard(0.05, tripped.append, grace_s=0.2, on_stuck=stuck.set).start()
+        guard.slept()
+        time.sleep(0.3)  # blocked, not running
+        out["after_block"] = list(tripped)
+        out["spells"] = guard.stopped_spells
+        guard.slept()
+        t0 = time.monotonic()
+        while not tripped and time.monotonic() - t0 < 5.0:
+            pass  # spinning
+        out["report"] = guard.stop()
+        done.set()
+
+    threading.Thread(target=loop, daemon=True).start()
+    assert done.wait(10.0)
+    assert out["after_block"] == [] and out["spells"] >= 1, out
+    assert tripped and tripped[0].startswith("runaway"), out
+    assert out["report"]["stopped_spells"] >= 1
+
+
 _SPIN = """
 import json, math, sys, threading, time
 from controller.runtime import realtime
@@ -164,6 +193,8 @@ class SpinningExo:
         self.k, self.sent, self.estopped, self.tripped_at = 0, [], False, None
     def read(self):
         self.k += 1
+        if self.k == 100:
+            print("ticking", flush=True)  # a test may stop the process from here on
         if self.k == 200:
             t0 = time.monotonic()
             while time.monotonic() - t0 < float(sys.argv[2]):
@@ -225,6 +256,37 @@ def test_a_spinning_loop_is_ended_by_the_guard_with_zero_torque() -> None:
     assert r["after_trip"] and all(t == [0.0, 0.0] for t in r["after_trip"])
     assert r["policy_after"] == "other"  # demoted: the machine is not starved
     assert r["guard"]["rt_throttling"]["runtime_us"] is not None
+
+
+def test_a_sigstopped_loop_is_a_stall_never_a_runaway() -> None:
+    """The real guarded loop's process stopped (SIGSTOP) for five times the runaway
+    limit: its thread used no CPU meanwhile, so the guard names no runaway (the loop's
+    own stall check ends the trial instead)."""
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _SPIN, "0.1", "0"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=REPO_ROOT,
+        env=dict(os.environ, PYTHONPATH=str(REPO_ROOT)),
+    )
+    try:
+        assert proc.stdout is not None
+        assert proc.stdout.readline().strip() == "ticking"
+        os.kill(proc.pid, signal.SIGSTOP)
+        time.sleep(0.5)
+        os.kill(proc.pid, signal.SIGCONT)
+        out, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    r = json.loads(out.strip().splitlines()[-1])
+    assert r["guard"]["tripped"] is None, r
+    assert not (r["fault"] or "").startswith("runaway"), r["fault"]
+    # Whether the guard woke before the loop's first sleep after SIGCONT is a race (it
+    # named the stop a runaway 1 time in 3 before): the thread-level test above is the
+    # deterministic one.
 
 
 def test_a_loop_that_spins_on_ends_its_process() -> None:
