@@ -192,6 +192,25 @@ def test_refusals_and_failures_are_sentences(
     )
 
 
+def test_typed_text_echoed_in_a_refusal_is_shown_as_text_never_markup(
+    page: tuple[Dashboard, FakeSupervisor, FakeClinic],
+) -> None:
+    dash, _sup, clinic = page
+    typed = "<img src=x onerror=alert(1)> [x](javascript:alert(1)) **bold**"
+
+    def refuse(code: str, create: bool = False) -> dict[str, Any]:
+        raise crud.InvalidInput(f"{code!r} is not a valid subject code", field="code")
+
+    clinic.subject_by_code = refuse  # type: ignore[method-assign]
+    dash.code_input.value = typed
+    dash._submit("starting the session", dash._start_session)
+    _wait_idle(dash)
+    assert "&lt;img src=x onerror=alert(1)&gt;" in dash.message, dash.message
+    assert "<img" not in dash.message and "<" not in dash.message.replace("&lt;", "")
+    assert "\\[x\\](javascript" in dash.message and "\\*\\*bold\\*\\*" in dash.message
+    assert "<img" not in dash.status_md.content
+
+
 LOOP = LoopHealth(ticks=0, missed_deadlines=0, period_ms=10.0, compute_ms=1.0,
                   jitter_p99_ms=0.1, updates=0)  # fmt: skip
 

@@ -30,6 +30,7 @@ import enum
 import html
 import io
 import logging
+import re
 import threading
 import time
 from collections import deque
@@ -86,6 +87,16 @@ TAB_TITLE = (
     '<iframe title="tab title" style="display:none" '
     "srcdoc=\"<script>parent.document.title='hipexo'</script>\"></iframe>"
 )
+
+
+_MARKUP = re.compile(r"([\\`*_\[\]])")
+
+
+def as_text(text: str) -> str:
+    """``text`` as markdown that shows it as typed, never as markup: HTML escaped (a
+    subject code ``<img src=x onerror=...>`` echoed in a refusal became a real ``<img>``)
+    and markdown's emphasis, code and link characters backslash-escaped."""
+    return _MARKUP.sub(r"\\\1", html.escape(text, quote=False))
 
 
 class TrialView(enum.Enum):
@@ -808,7 +819,7 @@ class Dashboard:
             try:
                 action()
             except Refused as exc:
-                self.message = f"**{exc.sentence}**"
+                self.message = f"**{as_text(exc.sentence)}**"
             except Exception:  # never an exception's text on the page
                 log.exception("dashboard action failed")
                 self.message = f"**Something went wrong while {doing}; see the server log.**"
@@ -861,7 +872,9 @@ class Dashboard:
                 + ". To begin a new visit instead, press Close visit, then Start session."
             )
         elif new_subject:
-            self.message = f"New subject {subject['code']}: visit 1 started (no saved data)."
+            self.message = (
+                f"New subject {as_text(subject['code'])}: visit 1 started (no saved data)."
+            )
         else:
             how = "fresh start" if fresh else "resumed"
             self.message = (
@@ -961,7 +974,7 @@ class Dashboard:
         try:
             trial_id = self.actions.estop()
         except Refused as exc:
-            self.message = f"E-STOP: {exc.sentence}"
+            self.message = f"E-STOP: {as_text(exc.sentence)}"
         else:
             # The latch is known now, before the supervisor's next status: the page's state
             # is E-STOP latched from this moment, never "running" beside it.
@@ -1154,7 +1167,7 @@ class Dashboard:
         try:
             visits, progress = self.actions.history(int(subject["id"]))
         except Refused as exc:
-            self.history_md.content = exc.sentence
+            self.history_md.content = as_text(exc.sentence)
             return
         with self._lock:
             if self.subject is not subject:  # the subject changed meanwhile
@@ -1345,7 +1358,7 @@ class Dashboard:
         kind = device.get("kind", "?")
         dev = f"{kind}, available" if device.get("available", True) else f"{kind}, UNAVAILABLE"
         return (
-            f"**Subject** {html.escape(who)} · **Visit** {visit} · "
+            f"**Subject** {as_text(who)} · **Visit** {visit} · "
             f"**Trial** {self._trial_phrase(state, short=True)} · **State** {state.value} · "
             f"**Device** {dev}"
         )
@@ -1357,13 +1370,14 @@ class Dashboard:
         if subject is None:
             session_text = "**Subject:** none — **visit:** none"
         elif sess is None:
-            session_text = f"**Subject:** {subject['code']} — **visit:** none open"
+            session_text = f"**Subject:** {as_text(subject['code'])} — **visit:** none open"
         else:
             started = sess["started_at"]
             when = started.strftime("%Y-%m-%d %H:%M") if hasattr(started, "strftime") else ""
             new = " (new subject)" if subject.get("created") and sess.get("number") == 1 else ""
             session_text = (
-                f"**Subject:** {subject['code']}{new} — **visit {sess.get('number', sess['id'])}**"
+                f"**Subject:** {as_text(subject['code'])}{new} — "
+                f"**visit {sess.get('number', sess['id'])}**"
                 f" (opened {when})  \n**Restored bins:** {sess['restored_bins']}"
             )
         _set_if_changed(self.session_md, "content", session_text)
