@@ -402,7 +402,8 @@ def _cmd_restore(args: argparse.Namespace) -> int:
         raise UsageError(str(exc)) from None
     print(
         f"restored {report.files} files ({report.bytes / 1e6:.1f} MB, every checksum "
-        f"verified) into {report.path}; start it with: hipexo serve --data-dir {report.path}"
+        f"verified, the database checked) into {report.path}; start it with: hipexo serve "
+        f"--data-dir {report.path}"
     )
     return 0
 

@@ -143,6 +143,8 @@ def read_manifest(tar: tarfile.TarFile, archive: Path) -> dict[str, Any]:
         raise BackupError(
             f"{archive} is not a hipexo backup (no readable manifest: {exc})"
         ) from None
+    if not isinstance(manifest, dict):
+        raise BackupError(f"{archive} is not a hipexo backup (its manifest is not an object)")
     if manifest.get("format") != FORMAT or manifest.get("version") != VERSION:
         raise BackupError(
             f"{archive} is not a hipexo backup of version {VERSION} "
@@ -151,15 +153,37 @@ def read_manifest(tar: tarfile.TarFile, archive: Path) -> dict[str, Any]:
     return manifest
 
 
-def restore(*, archive: Path, data_dir: Path, database_url: str) -> BackupReport:
-    """Restore ``archive`` into an empty (or new) ``data_dir``, every checksum verified."""
-    if not archive.is_file():
-        raise BackupError(f"backup archive not found: {archive}")
-    target_db = _db_file(database_url)
-    if target_db.resolve() != (data_dir / DB_NAME).resolve():
+def _expected_files(manifest: dict[str, Any], archive: Path) -> dict[str, dict[str, Any]]:
+    """The manifest's files by their safe name, each with a size and a sha256, the
+    database among them, none twice; else a sentence naming what is wrong."""
+    files = manifest.get("files")
+    if not isinstance(files, list):
+        raise BackupError(f"{archive}: its manifest lists no files; not restored")
+    out: dict[str, dict[str, Any]] = {}
+    for entry in files:
+        if not isinstance(entry, dict) or not isinstance(entry.get("path"), str):
+            raise BackupError(f"{archive}: its manifest has an entry without a path; not restored")
+        name = _safe_name(entry["path"])
+        digest, size = entry.get("sha256"), entry.get("size")
+        if not (isinstance(digest, str) and len(digest) == 64):
+            raise BackupError(
+                f"{archive}: its manifest gives {name} no sha256 checksum; not restored"
+            )
+        if not isinstance(size, int) or isinstance(size, bool) or size < 0:
+            raise BackupError(f"{archive}: its manifest gives {name} no size; not restored")
+        if name in out:
+            raise BackupError(f"{archive}: its manifest lists {name} twice; not restored")
+        out[name] = entry
+    if DB_NAME not in out:
+        raise BackupError(f"{archive} holds no database ({DB_NAME}); not restored")
+    return out
+
+
+def _empty_data_dir(data_dir: Path) -> None:
+    """``data_dir`` made (or found) empty and owner-only; a sentence if it is not."""
+    if data_dir.exists() and not data_dir.is_dir():
         raise BackupError(
-            f"restore puts the database at {data_dir / DB_NAME}, but the configured database "
-            f"is {target_db}: unset HIPEXO_DATABASE_URL or point it there"
+            f"{data_dir} is a file, not a folder: restore into an empty or new data dir"
         )
     if data_dir.exists():
         present = [p.name for p in data_dir.iterdir()]
@@ -169,41 +193,101 @@ def restore(*, archive: Path, data_dir: Path, database_url: str) -> BackupReport
                 "into an empty or new data dir, so nothing there is overwritten"
             )
     else:
-        data_dir.mkdir(parents=True, mode=DIR_MODE)
+        try:
+            data_dir.mkdir(parents=True, mode=DIR_MODE)
+        except OSError as exc:
+            raise BackupError(
+                f"the data dir {data_dir} cannot be made ({exc.strerror or exc}): restore "
+                "into an empty or new folder"
+            ) from None
     data_dir.chmod(DIR_MODE)
+
+
+def _extract(
+    tar: tarfile.TarFile, archive: Path, staging: Path, expected: dict[str, dict[str, Any]]
+) -> None:
+    """Every member into ``staging``, each checked against its manifest entry: a member
+    twice, one not in the manifest, a file where a folder is (or the other way round)
+    and a checksum that does not match are refused with a sentence."""
+    seen: set[str] = set()
+    for member in tar:
+        if member.name == MANIFEST:
+            continue
+        name = _safe_name(member.name)
+        if name not in expected or not member.isfile():
+            raise BackupError(f"{archive}: {name} is not in its manifest; not restored")
+        if name in seen:
+            raise BackupError(f"{archive} holds {name} twice; nothing was restored")
+        dest = staging / name
+        src = tar.extractfile(member)
+        assert src is not None
+        h = hashlib.sha256()
+        try:
+            dest.parent.mkdir(parents=True, exist_ok=True, mode=DIR_MODE)
+            fd = os.open(dest, os.O_WRONLY | os.O_CREAT | os.O_EXCL, FILE_MODE)
+            with os.fdopen(fd, "wb") as out:
+                while block := src.read(1 << 20):
+                    h.update(block)
+                    out.write(block)
+                out.flush()
+                os.fsync(out.fileno())
+        except (FileExistsError, NotADirectoryError, IsADirectoryError):
+            raise BackupError(
+                f"{archive} holds a file and a folder of one name ({name}); nothing was restored"
+            ) from None
+        if h.hexdigest() != expected[name]["sha256"]:
+            raise BackupError(
+                f"{archive}: {name} does not match its checksum (the archive is "
+                "damaged); nothing was restored"
+            )
+        seen.add(name)
+    missing = sorted(set(expected) - seen)
+    if missing:
+        raise BackupError(f"{archive} lacks {', '.join(missing[:3])}; nothing was restored")
+
+
+def _check_database(path: Path, archive: Path) -> str:
+    """The restored database's schema revision once it passes ``PRAGMA quick_check`` and
+    holds a schema these migrations know (the server upgrades an older one at start);
+    else a sentence. Before this check, a garbage database was "restored" and only
+    ``serve`` refused it."""
+    from app.db import migrate
+
+    problem = quick_check(path)
+    if problem is not None:
+        raise BackupError(f"{archive}: its database is damaged ({problem}); nothing was restored")
+    try:
+        revision = migrate.current(f"sqlite:///{path}")
+    except Exception as exc:  # sqlalchemy's errors for a file that is no database
+        raise BackupError(
+            f"{archive}: its database cannot be read ({exc}); nothing was restored"
+        ) from None
+    if revision is None or not migrate.known(revision):
+        raise BackupError(
+            f"{archive}: its database holds no hipexo schema this version knows "
+            f"(revision {revision!r}, newest known {migrate.head()!r}); nothing was restored"
+        )
+    return revision
+
+
+def restore(*, archive: Path, data_dir: Path, database_url: str) -> BackupReport:
+    """Restore ``archive`` into an empty (or new) ``data_dir``, every checksum verified
+    and the database checked (``quick_check``, a known schema) before anything lands."""
+    if not archive.is_file():
+        raise BackupError(f"backup archive not found: {archive}")
+    target_db = _db_file(database_url)
+    if target_db.resolve() != (data_dir / DB_NAME).resolve():
+        raise BackupError(
+            f"restore puts the database at {data_dir / DB_NAME}, but the configured database "
+            f"is {target_db}: unset HIPEXO_DATABASE_URL or point it there"
+        )
+    _empty_data_dir(data_dir)
     staging = data_dir / ".restoring"
     try:
         with tarfile.open(archive, mode="r:") as tar:
-            manifest = read_manifest(tar, archive)
-            expected = {_safe_name(str(e["path"])): e for e in manifest["files"]}
-            seen: set[str] = set()
-            for member in tar:
-                if member.name == MANIFEST:
-                    continue
-                name = _safe_name(member.name)
-                if name not in expected or not member.isfile():
-                    raise BackupError(f"{archive}: {name} is not in its manifest; not restored")
-                dest = staging / name
-                dest.parent.mkdir(parents=True, exist_ok=True, mode=DIR_MODE)
-                src = tar.extractfile(member)
-                assert src is not None
-                h = hashlib.sha256()
-                fd = os.open(dest, os.O_WRONLY | os.O_CREAT | os.O_EXCL, FILE_MODE)
-                with os.fdopen(fd, "wb") as out:
-                    while block := src.read(1 << 20):
-                        h.update(block)
-                        out.write(block)
-                    out.flush()
-                    os.fsync(out.fileno())
-                if h.hexdigest() != expected[name]["sha256"]:
-                    raise BackupError(
-                        f"{archive}: {name} does not match its checksum (the archive is "
-                        "damaged); nothing was restored"
-                    )
-                seen.add(name)
-            missing = sorted(set(expected) - seen)
-            if missing:
-                raise BackupError(f"{archive} lacks {', '.join(missing[:3])}; nothing was restored")
+            expected = _expected_files(read_manifest(tar, archive), archive)
+            _extract(tar, archive, staging, expected)
+        _check_database(staging / DB_NAME, archive)
     except tarfile.TarError as exc:
         shutil.rmtree(staging, ignore_errors=True)
         raise BackupError(f"{archive} is not a readable backup archive ({exc})") from None

@@ -45,3 +45,14 @@ def current(url: str) -> str | None:
 def head() -> str | None:
     """The newest revision the migrations folder provides."""
     return ScriptDirectory.from_config(alembic_config("sqlite://")).get_current_head()
+
+
+def known(revision: str) -> bool:
+    """Whether ``revision`` is one of the migrations folder's revisions."""
+    try:
+        return (
+            ScriptDirectory.from_config(alembic_config("sqlite://")).get_revision(revision)
+            is not None
+        )
+    except Exception:  # alembic's errors for an unknown or malformed revision id
+        return False
