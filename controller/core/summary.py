@@ -39,6 +39,9 @@ class AdaptationSummary(TypedDict, total=False):
     updates: int
     rejected: int
     dropped_jobs: int
+    #: Updates dropped as older than ``max_update_age_s`` when they reached the loop.
+    stale_dropped: int
+    max_update_age_s: float
     latency_ms: dict[str, Any]
 
 
