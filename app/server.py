@@ -59,6 +59,18 @@ def _store_outcome(outcomes: OutcomeStore, outcome: TrialResult) -> None:
     )
 
 
+def _keep_early(outcomes: OutcomeStore, outcome: TrialResult) -> None:
+    """The outcome the moment the controller reported it: its sidecar, before Stop waits
+    for the final snapshot and the recording's checksum."""
+    outcomes.keep_early(
+        trial_id=outcome.trial_id,
+        state=outcome.state,
+        fault=outcome.fault,
+        summary=outcome.summary,
+        snapshots=outcome.snapshots,
+    )
+
+
 def _jsonable(value: Any) -> Any:
     if isinstance(value, dict):
         return {str(k): _jsonable(v) for k, v in value.items()}
@@ -93,6 +105,7 @@ def create_app(settings: Settings) -> FastAPI:
         settings.config,
         settings.recordings_dir,
         on_finished=lambda outcome: _store_outcome(outcomes, outcome),
+        on_ending=lambda outcome: _keep_early(outcomes, outcome),
     )
     clinic = Clinic(
         factory,

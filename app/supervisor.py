@@ -94,6 +94,7 @@ class Supervisor:
         on_finished: Callable[[TrialResult], None],
         *,
         device: DeviceLink | None = None,
+        on_ending: Callable[[TrialResult], None] | None = None,
     ) -> None:
         self.cfg = cfg
         self.recordings_dir = recordings_dir
@@ -105,7 +106,11 @@ class Supervisor:
         self._faults: deque[Fault] = deque(maxlen=50)
         self._fault_ids = itertools.count(1)
         self.runtime = Runtime(
-            cfg, device=device, on_ended=self._ended, on_telemetry=self._on_telemetry
+            cfg,
+            device=device,
+            on_ended=self._ended,
+            on_telemetry=self._on_telemetry,
+            on_ending=on_ending,
         )
         # The runtime's faults are a bounded ring of typed faults: counted as they are
         # appended, so new ones are told by sequence, never by a clock that can step back.

@@ -26,7 +26,7 @@ import os
 import threading
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -227,6 +227,35 @@ class OutcomeStore:
             log.error("trial %d: outcome file could not be written: %s", trial_id, exc)
         return self._apply_or_pend(outcome, attempts=self.attempts)
 
+    def keep_early(
+        self,
+        *,
+        trial_id: int,
+        state: TrialState,
+        fault: str | None,
+        summary: Mapping[str, Any],
+        snapshots: tuple[bytes, bytes] | None,
+    ) -> None:
+        """The sidecar of a trial whose controller has just reported its end, before its
+        recording is checksummed and its final snapshot taken (:meth:`store_result`
+        replaces it): a server killed meanwhile keeps the state, the cause and the latest
+        periodic snapshot; the next start finishes the recording (:meth:`apply_sidecars`).
+        Never raises: the full outcome follows."""
+        outcome = Outcome(
+            trial_id=trial_id,
+            state=state.value,
+            fault=fault,
+            summary={**plain_json(summary), "kept_early": True},
+            ended_at=datetime.now(UTC).isoformat(),
+            recording=None,
+            snapshots=snapshots if snapshots and len(snapshots) == 2 else None,
+            bins=(0, 0),
+        )
+        try:
+            self.write_sidecar(outcome)
+        except OSError as exc:
+            log.error("trial %d: early outcome file could not be written: %s", trial_id, exc)
+
     def _apply_or_pend(self, outcome: Outcome, attempts: int) -> bool:
         why = "not tried"
         for attempt in range(attempts):
@@ -363,6 +392,19 @@ class OutcomeStore:
             self.apply_pending()
 
     # --- at server start ----------------------------------------------------------------
+    def _with_recording(self, outcome: Outcome) -> Outcome:
+        """``outcome`` with its trial's recording finished now (recovered from its
+        ``.part`` where the controller could not seal it)."""
+        try:
+            rec = self.store.finish(outcome.trial_id)
+        except (OSError, ValueError) as exc:
+            log.error("trial %d: recording could not be finished: %s", outcome.trial_id, exc)
+            return outcome
+        if rec is None:
+            return outcome
+        found = {"path": rec.relative, "size_bytes": rec.size_bytes, "sha256": rec.sha256}
+        return replace(outcome, recording=found)
+
     def apply_sidecars(self, trial_ids: list[int]) -> list[int]:
         """Trials the database holds as ``running`` whose sidecar exists: store them with
         the sidecar's state and cause (a previous server could not). Returns those ids."""
@@ -371,6 +413,8 @@ class OutcomeStore:
             outcome = self.read_sidecar(tid)
             if outcome is None:
                 continue
+            if outcome.recording is None:  # kept early: the recording was not finished
+                outcome = self._with_recording(outcome)
             if self.apply(outcome, delayed="the database could not be written when it ended"):
                 done.append(tid)
         return done

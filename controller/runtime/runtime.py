@@ -317,6 +317,16 @@ def _recover_recording(out: Path) -> None:
     log.warning("recovered %s: %s", out, report.describe())
 
 
+def _decide(estopped: bool, msg: TrialEnded) -> tuple[TrialState, str | None]:
+    """A trial's final state and fault from its controller's report: an E-STOP makes it
+    aborted, a fault (other than the E-STOP's) faulted."""
+    if estopped:
+        return TrialState.ABORTED, "e-stop"
+    if msg.fault is not None and msg.fault_kind is not FaultKind.ESTOP:
+        return TrialState.FAULTED, msg.fault
+    return TrialState.COMPLETED, None
+
+
 def _drain(q: Any) -> None:
     with contextlib.suppress(Exception):
         while True:
@@ -333,12 +343,18 @@ class Runtime:
         device: DeviceLink | None = None,
         on_ended: Callable[[TrialResult], None] | None = None,
         on_telemetry: Callable[[TelemetryBatch], None] | None = None,
+        on_ending: Callable[[TrialResult], None] | None = None,
         adaptation: bool = True,
         ctx: BaseContext | None = None,
     ) -> None:
         self.cfg = cfg
         self.device = device if device is not None else make_device(cfg)
         self.on_ended = on_ended
+        #: Called with the trial's outcome the moment its controller reports it (state,
+        #: fault, summary; the latest periodic snapshot; no recording yet), before the
+        #: final snapshot and the device's report: what the caller keeps durably, so that
+        #: a server killed while a trial ends loses neither (see :meth:`_on_trial_ended`).
+        self.on_ending = on_ending
         self.on_telemetry = on_telemetry
         self.with_adaptation = adaptation
         self.ctx = ctx or multiprocessing.get_context("spawn")
@@ -816,6 +832,7 @@ class Runtime:
                 return  # another thread is ending it already
             trial.finishing = True
         summary = msg.summary.copy()
+        self._announce_ending(trial, msg, summary)
         snap = (
             self.snapshot(timeout_s=3.0) if trial.plan.spec.adapt and self.with_adaptation else None
         )
@@ -834,18 +851,10 @@ class Runtime:
         with self._end_lock:
             trial.decided = True
             estopped = self._estop.is_set() or trial.ending == "estop"
-        if estopped:
-            state = TrialState.ABORTED
-        elif msg.fault is not None and msg.fault_kind is not FaultKind.ESTOP:
-            state = TrialState.FAULTED
-        else:
-            state = TrialState.COMPLETED
+        state, fault = _decide(estopped, msg)
         summary["estop"] = estopped
         rec = summary.get("recording", {}).get("path")
         recording = Path(rec) if rec and Path(rec).exists() else None
-        fault = msg.fault if state is not TrialState.COMPLETED else None
-        if state is TrialState.ABORTED:
-            fault = "e-stop"
         if state is TrialState.FAULTED and fault:
             self.faults.append(
                 RuntimeFault(
@@ -856,6 +865,22 @@ class Runtime:
             )
         result = TrialResult(trial.plan.trial_id, state, summary, recording, snapshots, bins, fault)
         self._complete(trial, result)
+
+    def _announce_ending(self, trial: _Trial, msg: TrialEnded, summary: TrialSummary) -> None:
+        """The outcome as the controller reported it, to :attr:`on_ending` at once: the
+        final snapshot (up to 3 s) and the recording's checksum come after, and a server
+        killed in between (0.15-0.4 s after a Stop) lost the outcome."""
+        if self.on_ending is None:
+            return
+        state, fault = _decide(self._estop.is_set() or trial.ending == "estop", msg)
+        snapshots = trial.latest_snapshot or trial.snapshots
+        early = TrialResult(
+            trial.plan.trial_id, state, summary.copy(), None, snapshots, (0, 0), fault
+        )
+        try:
+            self.on_ending(early)
+        except Exception:
+            log.exception("keeping trial %s's outcome early failed", trial.plan.trial_id)
 
     def _judge_misses(self, summary: TrialSummary) -> None:
         """The loop's missed deadlines against the canary in the same seconds: a miss at a

@@ -366,3 +366,37 @@ def test_a_damaged_recording_is_a_sentence_not_an_error(
         visits.review(trial_id)
     (visit,) = visits.history(sess["subject_id"])
     assert visit.trials[0].torque_rmse_nm is None
+
+
+def test_an_outcome_kept_early_survives_a_server_killed_before_the_stop_answered(
+    visits: Visits, factory: sessionmaker[Session]
+) -> None:
+    """The sidecar written the moment the controller reported the end (before the final
+    snapshot and the recording's checksum): a server killed then, the next start stores
+    the trial as it ended, with its recording and the latest periodic snapshot (before:
+    ``aborted``, "the server stopped", personalization lost)."""
+    from app.clinic.outcomes import OutcomeStore
+    from controller.adaptation.adapter import SideAdapter
+    from controller.core.config import load_config
+
+    sess = visits.start_session(visits.subject_by_code("S1", create=True)["id"])
+    tid = _trial(factory, visits.store, sess["id"], state=TrialState.RUNNING)
+    cfg = load_config().adaptation
+    blob = SideAdapter(cfg, np.zeros((2, 80)), np.zeros(2), "manifold_replay", 0).snapshot()
+    OutcomeStore(factory, visits.store).keep_early(
+        trial_id=tid,
+        state=TrialState.COMPLETED,
+        fault=None,
+        summary={"loop": {"ticks": 200}},
+        snapshots=(blob, blob),
+    )
+    # The server is killed here; the next one starts.
+    assert visits.recover_interrupted(OutcomeStore(factory, visits.store)) == [tid]
+    with factory() as db:
+        trial = crud.get_trial(db=db, trial_id=tid)
+        assert trial.state == TrialState.COMPLETED.value and trial.fault is None
+        assert trial.summary["loop"] == {"ticks": 200} and trial.summary["kept_early"]
+        rec = crud.recording_for_trial(db=db, trial_id=tid)
+        assert rec is not None and visits.store.resolve(rec.path).exists()
+        snap = crud.latest_snapshot(db=db, subject_id=sess["subject_id"])
+        assert snap is not None and snap.trial_id == tid

@@ -20,6 +20,7 @@ import time
 from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -261,3 +262,25 @@ def test_a_long_adaptation_stall_leaves_the_loop_alone_and_its_stale_updates_are
         m["latency_ms"] <= max_age_s * 1e3 + 20.0
         for _, m in read_recording(Path(plan.out))["/adaptation/update"]
     )
+
+
+def test_the_outcome_is_handed_over_the_moment_the_controller_reports_it(
+    runtime: Runtime, tmp_path: Path
+) -> None:
+    """``on_ending`` gets the trial's state, fault and summary before the final snapshot
+    and the recording's checksum (``on_ended``): what the server keeps durably at once."""
+    seen: list[tuple[str, Any]] = []
+    runtime.on_ending = lambda r: seen.append(("ending", r))
+    before, runtime.on_ended = runtime.on_ended, lambda r: seen.append(("ended", r))
+    try:
+        _ready(runtime)
+        _start(runtime, tmp_path)
+        time.sleep(2.0)
+        result = runtime.stop()
+    finally:
+        runtime.on_ending, runtime.on_ended = None, before
+    assert [kind for kind, _ in seen] == ["ending", "ended"], seen
+    early = seen[0][1]
+    assert early.trial_id == result.trial_id and early.state is result.state
+    assert early.state is TrialState.COMPLETED and early.fault is None
+    assert early.recording is None and early.summary["loop"]["ticks"] > 100
