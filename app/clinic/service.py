@@ -8,14 +8,13 @@ codes; the dashboard shows their messages.
 
 from __future__ import annotations
 
-import contextvars
-import threading
 import time
 from pathlib import Path
 from typing import Any
 
 from sqlalchemy.orm import Session, sessionmaker
 
+from app.clinic.audit_aside import AsideAudits
 from app.clinic.outcomes import DatabaseUnavailable, OutcomeStore
 from app.clinic.recordings import InsufficientStorage, RecordingStore
 from app.clinic.visits import TorqueReference, Visits
@@ -57,6 +56,8 @@ class Clinic(Visits):
         )
         self.supervisor = supervisor
         self.outcomes = outcomes or OutcomeStore(sessions, store)
+        #: Stop's and E-STOP's audit rows: filed at once, stored when the database allows.
+        self.audits = AsideAudits(sessions, store.root)
 
     def _check_storage(self) -> None:
         """Refuse a start the database or the disk cannot take: 503 while an earlier
@@ -275,16 +276,11 @@ class Clinic(Visits):
         return trial_id
 
     def _audit_aside(self, action: str, trial_id: int | None) -> None:
-        """Audit a safety action on a thread of its own: Stop and E-STOP wait for no
-        database. The thread runs in the caller's context, so the entry names who acted."""
-
-        def write() -> None:
-            with self.sessions() as db:
-                crud.audit(db=db, action=action, trial_id=trial_id, detail={"trial": trial_id})
-                db.commit()
-
-        context = contextvars.copy_context()
-        threading.Thread(target=context.run, args=(write,), daemon=True).start()
+        """Audit a safety action without waiting for the database (Stop and E-STOP wait
+        for none): filed durably now, naming who acted, and stored by
+        :class:`~app.clinic.audit_aside.AsideAudits` as soon as the database takes it (a
+        lock across a Stop lost the row before)."""
+        self.audits.add(action, trial_id)
 
     def clear_estop(self) -> None:
         try:
