@@ -96,6 +96,9 @@ def test_a_stopped_server_fades_the_torque_and_ends_the_trial_supervisor_lost(
         assert t["fault"].startswith("supervisor_lost: the server stopped answering"), t["fault"]
         assert t["summary"]["fault_kind"] == "supervisor_lost"
         times, cmd = _commands(c, t, tmp_path)
+        # The page's banner (the server's faults) says so once the server answers again.
+        banners = [f["message"] for f in c.get("/api/status").json()["faults"]]
+        assert any("the server stopped answering" in m for m in banners), banners
         # Then the server answers again, and the next trial runs.
         again = _start_trial(c, "SUP-2")
         assert c.post(f"/api/trials/{again['id']}/stop").status_code == 200

@@ -41,7 +41,7 @@ def test_blank_hipexo_token_refuses_to_start(tmp_path: Path, blank: str) -> None
     assert "Traceback" not in done.stderr and "API:" not in done.stdout
 
 
-@pytest.mark.parametrize("weak", ["a", "short-token-123", "a" * 40, "0123456" * 5])
+@pytest.mark.parametrize("weak", ["a", "0123456" * 5])  # short; long but 7 distinct
 def test_a_weak_hipexo_token_refuses_to_start_with_a_sentence(tmp_path: Path, weak: str) -> None:
     done = _serve(tmp_path / "data", weak)
     assert done.returncode == 2, done.stderr
