@@ -8,14 +8,13 @@ codes; the dashboard shows their messages.
 
 from __future__ import annotations
 
-import contextvars
-import threading
 import time
 from pathlib import Path
 from typing import Any
 
 from sqlalchemy.orm import Session, sessionmaker
 
+from app.clinic.audit_aside import AsideAudits
 from app.clinic.outcomes import DatabaseUnavailable, OutcomeStore
 from app.clinic.recordings import InsufficientStorage, RecordingStore
 from app.clinic.visits import TorqueReference, Visits
@@ -27,6 +26,7 @@ from controller.core.messages import TrialState
 from controller.core.spec import TrialSpec, TrialSpecError
 from controller.core.tables import HeelStrikeSource
 from controller.core.tasks import Task
+from controller.hardware.bringup import MAX_CHECK_DURATION_S, MIN_CHECK_DURATION_S
 
 __all__ = ["Clinic", "DatabaseUnavailable", "InsufficientStorage", "RuntimeUnavailable"]
 
@@ -57,6 +57,8 @@ class Clinic(Visits):
         )
         self.supervisor = supervisor
         self.outcomes = outcomes or OutcomeStore(sessions, store)
+        #: Stop's and E-STOP's audit rows: filed at once, stored when the database allows.
+        self.audits = AsideAudits(sessions, store.root)
 
     def _check_storage(self) -> None:
         """Refuse a start the database or the disk cannot take: 503 while an earlier
@@ -326,16 +328,11 @@ class Clinic(Visits):
         return trial_id
 
     def _audit_aside(self, action: str, trial_id: int | None) -> None:
-        """Audit a safety action on a thread of its own: Stop and E-STOP wait for no
-        database. The thread runs in the caller's context, so the entry names who acted."""
-
-        def write() -> None:
-            with self.sessions() as db:
-                crud.audit(db=db, action=action, trial_id=trial_id, detail={"trial": trial_id})
-                db.commit()
-
-        context = contextvars.copy_context()
-        threading.Thread(target=context.run, args=(write,), daemon=True).start()
+        """Audit a safety action without waiting for the database (Stop and E-STOP wait
+        for none): filed durably now, naming who acted, and stored by
+        :class:`~app.clinic.audit_aside.AsideAudits` as soon as the database takes it (a
+        lock across a Stop lost the row before)."""
+        self.audits.add(action, trial_id)
 
     def clear_estop(self) -> None:
         try:
@@ -399,8 +396,12 @@ class Clinic(Visits):
             raise crud.InvalidInput(
                 f"must be non-zero and at most 2 N·m in size, got {torque_nm}", field="torque_nm"
             )
-        if not 0 < duration_s <= 0.5:
-            raise crud.InvalidInput(f"must be in (0, 0.5] s, got {duration_s}", field="duration_s")
+        if not MIN_CHECK_DURATION_S <= duration_s <= MAX_CHECK_DURATION_S:
+            raise crud.InvalidInput(
+                f"must be in [{MIN_CHECK_DURATION_S}, {MAX_CHECK_DURATION_S}] s (ten ticks at "
+                f"least: a shorter pulse cannot move the hip), got {duration_s}",
+                field="duration_s",
+            )
         limit = torque_limit_nm(self.supervisor.cfg)
         if abs(torque_nm) > limit:
             raise crud.InvalidInput(

@@ -41,6 +41,9 @@ its recording recovered, and a fresh controller is started. The flags the runtim
 with its controllers (stop, E-STOP) take no lock either, so a process stopped or killed in
 the middle of reading one can never block a Stop or an E-STOP. Stop answers within
 :data:`STOP_TIMEOUT_S` plus the kill; a start gives up after :data:`START_TIMEOUT_S`.
+The other way round, the runtime beats its controller (a thread of its own, every 50 ms):
+a controller whose supervisor has been silent for ``[control] supervisor_timeout_s`` (this
+process stopped or hung) fades its trial's torque to zero and ends it ``supervisor_lost``.
 
 **Watchdog trips.** Each motor watchdog trip (reported by the simulated motors; inferred
 from the loop's gaps on a real bus) is counted in ``summary["device"]["watchdog_trips"]``
@@ -232,6 +235,7 @@ def _controller_main(
     beat: Any,
     tick: Any,
     speed: Any = None,
+    supervisor: Any = None,
 ) -> None:
     ignore_stop_signals()  # the runtime decides when we stop
     from controller.runtime.controller_process import (
@@ -256,6 +260,7 @@ def _controller_main(
         parent_pid,
         tick_clock=tick,
         speed=speed,
+        supervisor=supervisor,
     )
 
 
@@ -289,6 +294,16 @@ def _recover_recording(out: Path) -> None:
     log.warning("recovered %s: %s", out, report.describe())
 
 
+def _decide(estopped: bool, msg: TrialEnded) -> tuple[TrialState, str | None]:
+    """A trial's final state and fault from its controller's report: an E-STOP makes it
+    aborted, a fault (other than the E-STOP's) faulted."""
+    if estopped:
+        return TrialState.ABORTED, "e-stop"
+    if msg.fault is not None and msg.fault_kind is not FaultKind.ESTOP:
+        return TrialState.FAULTED, msg.fault
+    return TrialState.COMPLETED, None
+
+
 def _drain(q: Any) -> None:
     with contextlib.suppress(Exception):
         while True:
@@ -305,12 +320,18 @@ class Runtime:
         device: DeviceLink | None = None,
         on_ended: Callable[[TrialResult], None] | None = None,
         on_telemetry: Callable[[TelemetryBatch], None] | None = None,
+        on_ending: Callable[[TrialResult], None] | None = None,
         adaptation: bool = True,
         ctx: BaseContext | None = None,
     ) -> None:
         self.cfg = cfg
         self.device = device if device is not None else make_device(cfg)
         self.on_ended = on_ended
+        #: Called with the trial's outcome the moment its controller reports it (state,
+        #: fault, summary; the latest periodic snapshot; no recording yet), before the
+        #: final snapshot and the device's report: what the caller keeps durably, so that
+        #: a server killed while a trial ends loses neither (see :meth:`_on_trial_ended`).
+        self.on_ending = on_ending
         self.on_telemetry = on_telemetry
         self.with_adaptation = adaptation
         self.ctx = ctx or multiprocessing.get_context("spawn")
@@ -334,6 +355,10 @@ class Runtime:
         #: The belt speed the running trial's profile scales with (set at each start; a
         #: clinician may change it mid-trial, :meth:`set_speed`).
         self._speed = ctx_.RawValue("d", 0.0)
+        #: This runtime's beat, watched by its controllers during a trial (see
+        #: :meth:`_beat_controller`): written from the start, so a first trial never
+        #: reads a beat of zero.
+        self._supervisor_beat: Any = ctx_.RawValue("d", time.monotonic())
         # The controller's adaptation queues: new with each controller process; the
         # relay threads forward them to whichever adaptation process is current.
         self._relay = AdaptationRelay(ctx_, self._closing, self._on_snapshot)
@@ -378,6 +403,7 @@ class Runtime:
             (lambda: relay_canary(self._closing, self._canary_now), "runtime-canary"),
             (self._supervise, "runtime-supervise"),
             (self._heartbeat, "runtime-heartbeat"),
+            (self._beat_controller, "runtime-beat"),
         ):
             t = threading.Thread(target=target, name=name, daemon=True)
             t.start()
@@ -441,6 +467,7 @@ class Runtime:
                 beat.value,
                 tick,
                 self._speed,
+                self._supervisor_beat,
             ),
             "hipexo-controller",
         ).start()
@@ -830,6 +857,7 @@ class Runtime:
                 return  # another thread is ending it already
             trial.finishing = True
         summary = msg.summary.copy()
+        self._announce_ending(trial, msg, summary)
         snap = (
             self.snapshot(timeout_s=3.0) if trial.plan.spec.adapt and self.with_adaptation else None
         )
@@ -848,18 +876,10 @@ class Runtime:
         with self._end_lock:
             trial.decided = True
             estopped = self._estop.is_set() or trial.ending == "estop"
-        if estopped:
-            state = TrialState.ABORTED
-        elif msg.fault is not None and msg.fault_kind is not FaultKind.ESTOP:
-            state = TrialState.FAULTED
-        else:
-            state = TrialState.COMPLETED
+        state, fault = _decide(estopped, msg)
         summary["estop"] = estopped
         rec = summary.get("recording", {}).get("path")
         recording = Path(rec) if rec and Path(rec).exists() else None
-        fault = msg.fault if state is not TrialState.COMPLETED else None
-        if state is TrialState.ABORTED:
-            fault = "e-stop"
         if state is TrialState.FAULTED and fault:
             self.faults.append(
                 RuntimeFault(
@@ -870,6 +890,22 @@ class Runtime:
             )
         result = TrialResult(trial.plan.trial_id, state, summary, recording, snapshots, bins, fault)
         self._complete(trial, result)
+
+    def _announce_ending(self, trial: _Trial, msg: TrialEnded, summary: TrialSummary) -> None:
+        """The outcome as the controller reported it, to :attr:`on_ending` at once: the
+        final snapshot (up to 3 s) and the recording's checksum come after, and a server
+        killed in between (0.15-0.4 s after a Stop) lost the outcome."""
+        if self.on_ending is None:
+            return
+        state, fault = _decide(self._estop.is_set() or trial.ending == "estop", msg)
+        snapshots = trial.latest_snapshot or trial.snapshots
+        early = TrialResult(
+            trial.plan.trial_id, state, summary.copy(), None, snapshots, (0, 0), fault
+        )
+        try:
+            self.on_ending(early)
+        except Exception:
+            log.exception("keeping trial %s's outcome early failed", trial.plan.trial_id)
 
     def _judge_misses(self, summary: TrialSummary) -> None:
         """The loop's missed deadlines against the canary in the same seconds: a miss at a
@@ -1093,6 +1129,16 @@ class Runtime:
             if silent_s > hung_after_s:
                 why = f"the controller process did not answer for {silent_s * 1e3:.0f} ms"
                 self._kill_hung(proc, why)
+
+    def _beat_controller(self) -> None:
+        """Prove to the controller that its supervisor runs: ``time.monotonic()`` into
+        the shared double every :data:`SUPERVISE_PERIOD_S`, on a thread that does nothing
+        else (a slow query never delays a beat). A stopped or hung runtime stops beating,
+        and the controller ends its trial (``[control] supervisor_timeout_s``)."""
+        while True:
+            self._supervisor_beat.value = time.monotonic()
+            if self._closing.wait(SUPERVISE_PERIOD_S):
+                return
 
     def _on_snapshot(self, reply: SnapshotReply) -> None:
         """The adaptation state's latest snapshot: what a restarted adaptation resumes

@@ -57,6 +57,31 @@ def test_subject_codes_are_validated_and_unique(client: TestClient) -> None:
     assert [s["code"] for s in client.get("/api/subjects").json()] == ["P_01-a"]
 
 
+def test_a_code_differing_only_in_case_or_width_is_409_naming_the_existing(
+    client: TestClient,
+) -> None:
+    assert client.post("/api/subjects", json={"code": "P01"}).status_code == 201
+    for twin in ("p01", "\uff30\uff10\uff11", "\uff50\uff10\uff11"):  # p01, Ｐ０１, ｐ０１
+        r = client.post("/api/subjects", json={"code": twin})
+        assert r.status_code == 409, (twin, r.status_code, r.text)
+        assert "'P01' already exists" in r.json()["detail"], r.json()
+    # A full-width code no other code resembles is stored as the code it looks like.
+    r = client.post("/api/subjects", json={"code": "\uff31\uff17"})  # Ｑ７
+    assert r.status_code == 201 and r.json()["code"] == "Q7"
+    assert [s["code"] for s in client.get("/api/subjects").json()] == ["P01", "Q7"]
+
+
+def test_a_direction_check_below_the_physical_floor_is_422(client: TestClient) -> None:
+    sid = client.post("/api/subjects", json={"code": "DIR-1"}).json()["id"]
+    sess = client.post(f"/api/subjects/{sid}/sessions", json={}).json()["id"]
+    for tiny in (1e-300, 0.05, 0.0):
+        r = client.post(
+            f"/api/sessions/{sess}/direction-check", json={"side": "left", "duration_s": tiny}
+        )
+        assert r.status_code == 422, (tiny, r.status_code, r.text)
+        assert "duration_s" in r.json()["detail"], r.json()
+
+
 def test_unknown_ids_are_404_and_bad_trial_bodies_name_the_field(client: TestClient) -> None:
     for url in (
         "/api/subjects/99",
@@ -125,8 +150,8 @@ def test_generated_token_is_owner_only_and_stable(
     mode = stat.S_IMODE(os.stat(tmp_path / "hipexo.token").st_mode)
     assert mode == 0o600 and len(t1) >= 32
     assert load_or_create_token(tmp_path) == t1
-    monkeypatch.setenv("HIPEXO_TOKEN", "from-env")
-    assert load_or_create_token(tmp_path) == "from-env"
+    monkeypatch.setenv("HIPEXO_TOKEN", "from-env-0123456789-abcdefghijklmn")
+    assert load_or_create_token(tmp_path) == "from-env-0123456789-abcdefghijklmn"
 
 
 def test_openapi_documents_every_status_and_media_type(client: TestClient) -> None:

@@ -20,6 +20,7 @@ import time
 from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -230,3 +231,56 @@ def test_a_stopped_adaptation_process_never_holds_the_loop(
     assert result.summary["adaptation"]["updates"] >= 1  # it went on once continued
     _, cmd, _ = _commands(Path(plan.out))
     assert np.abs(cmd).max() > 1.0
+
+
+def test_a_long_adaptation_stall_leaves_the_loop_alone_and_its_stale_updates_are_dropped(
+    runtime: Runtime, tmp_path: Path
+) -> None:
+    """SIGSTOP of the adaptation process for 10 s, then SIGCONT: the backlog it then
+    answers is older than ``[adaptation] max_update_age_s``: dropped and counted (summary
+    and recording), never applied, and the loop takes at most one message per side and
+    tick, so the burst never reaches its deadlines."""
+    max_age_s = runtime.cfg.adaptation.max_update_age_s
+    _ready(runtime)
+    plan = _start(runtime, tmp_path)
+    time.sleep(3.0)
+    _pause(_pid(runtime, "adaptation"), 10.0)
+    time.sleep(5.0)
+    assert runtime.wait(0.0) is None
+    result = runtime.stop()
+    assert result.state is TrialState.COMPLETED, result.fault
+    adaptation = result.summary["adaptation"]
+    assert adaptation["stale_dropped"] >= 1, adaptation
+    assert adaptation["max_update_age_s"] == max_age_s
+    # Every update applied was younger than the bound (latency: trigger to weights in use).
+    assert adaptation["latency_ms"]["max"] <= max_age_s * 1e3 + 20.0, adaptation
+    stalls = result.summary["loop"]["stalls"]
+    assert stalls["count"] == 0 or stalls["longest_ms"] < STALL_FAULT_S * 1e3, stalls
+    stats = read_recording(Path(plan.out))["/loop/stats"]
+    assert max(m.get("stale_updates") or 0 for _, m in stats) >= 1
+    assert all(
+        m["latency_ms"] <= max_age_s * 1e3 + 20.0
+        for _, m in read_recording(Path(plan.out))["/adaptation/update"]
+    )
+
+
+def test_the_outcome_is_handed_over_the_moment_the_controller_reports_it(
+    runtime: Runtime, tmp_path: Path
+) -> None:
+    """``on_ending`` gets the trial's state, fault and summary before the final snapshot
+    and the recording's checksum (``on_ended``): what the server keeps durably at once."""
+    seen: list[tuple[str, Any]] = []
+    runtime.on_ending = lambda r: seen.append(("ending", r))
+    before, runtime.on_ended = runtime.on_ended, lambda r: seen.append(("ended", r))
+    try:
+        _ready(runtime)
+        _start(runtime, tmp_path)
+        time.sleep(2.0)
+        result = runtime.stop()
+    finally:
+        runtime.on_ending, runtime.on_ended = None, before
+    assert [kind for kind, _ in seen] == ["ending", "ended"], seen
+    early = seen[0][1]
+    assert early.trial_id == result.trial_id and early.state is result.state
+    assert early.state is TrialState.COMPLETED and early.fault is None
+    assert early.recording is None and early.summary["loop"]["ticks"] > 100
