@@ -113,6 +113,28 @@ def _cmd_train_baseline(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_fit_ridge_alpha(args: argparse.Namespace) -> int:
+    import json
+
+    from controller.core.config import ConfigError, load_config
+    from controller.research.protocol import load_protocol
+    from controller.research.training import fit_ridge_alpha
+
+    cfg = load_config(args.config)
+    try:
+        protocol = load_protocol(args.protocol, cfg.resolve(cfg.paths.protocols_dir))
+    except ConfigError as exc:
+        raise UsageError(str(exc)) from None
+    res = fit_ridge_alpha(cfg, cfg.resolve(cfg.paths.models_dir), protocol, args.subjects)
+    for cell, row in res["by_cell"].items():
+        print(f"{cell}: score {row['score']:.4f} N·m")
+    print(f"ridge_history = {res['ridge_history']!r}, ridge_alpha = {res['ridge_alpha']!r}")
+    if args.out:
+        Path(args.out).write_text(json.dumps(res, indent=1) + "\n")
+        print(f"wrote {args.out}")
+    return 0
+
+
 def _executor(args: argparse.Namespace) -> Any:
     """The executor that ``--executor``, ``--ray-address`` and ``--workers`` ask for."""
     from app.executors import make_executor
@@ -566,6 +588,18 @@ def _add_train_baseline(sub: _Subcommands) -> None:
     p.set_defaults(handler=_cmd_train_baseline)
 
 
+def _add_fit_ridge_alpha(sub: _Subcommands) -> None:
+    p = sub.add_parser(
+        "fit-ridge-alpha",
+        help="set manifold_ridge's proximal weight on held-out able-bodied subjects",
+    )
+    p.add_argument("--protocol", default="paper", metavar="{paper|FILE.toml}")
+    p.add_argument("--subjects", type=_positive_int, default=3, metavar="N")
+    p.add_argument("--out", default=None, metavar="FILE.json")
+    p.add_argument("--config", default=None, metavar="FILE.toml")
+    p.set_defaults(handler=_cmd_fit_ridge_alpha)
+
+
 def _add_evaluate(sub: _Subcommands) -> None:
     p = sub.add_parser(
         "evaluate", help="run the paper's protocol (or adapt over a recording) and report"
@@ -824,6 +858,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _add_simulate(sub)
     _add_train_baseline(sub)
+    _add_fit_ridge_alpha(sub)
     _add_evaluate(sub)
     _add_sweep(sub)
     _add_trial(sub)

@@ -66,6 +66,7 @@ from controller.adaptation.replay import Bin as Bin
 from controller.adaptation.replay import Sample as Sample
 from controller.adaptation.replay import strategy
 from controller.adaptation.replay.oracle_replay import ORACLE_TASK_CAPACITY as ORACLE_TASK_CAPACITY
+from controller.adaptation.statistics import Stats, StatsBuffer, theta_of
 from controller.core.config import AdaptationConfig
 from controller.estimator.phase import cos_sin_from_phase, phase_from_cos_sin, phase_rmse_pct
 
@@ -416,6 +417,10 @@ class SideAdapter:
         self.task_seen: dict[str, int] = {}
         self.rng = np.random.default_rng([cfg.seed, side, self.strategy.seed_index])
         self._eval = _EvalSet(self.w.shape[1])
+        #: The bins' sufficient statistics (strategies with ``statistics``, e.g.
+        #: manifold_ridge), and those of the cycles of the update in progress.
+        self.stats = StatsBuffer(self.w.shape[1] + 1) if self.strategy.statistics else None
+        self.current_stats: Stats | None = None
         #: Rank bins incrementally (exact within a bounded re-scoring; _EvalSet's doc);
         #: False ranks every bin afresh each update, as Algorithm 1 is written.
         self.incremental = True
@@ -445,12 +450,35 @@ class SideAdapter:
             self.bins[key] = Bin(key, sample, opened_at=self.n_adapt, replaced_at=self.n_adapt)
         self._eval.put(key, sample)
 
+    def put_stats_bin(self, key: str, sample: Sample, stats: Stats, accumulate: bool) -> None:
+        """Open bin ``key`` or give it new data, as statistics (the bin's sample keeps
+        the newest cycles' latent and task, no features)."""
+        assert self.stats is not None
+        light = Sample(
+            np.empty((0, self.w.shape[1]), dtype=np.float32),
+            np.empty(0),
+            sample.latent,
+            sample.task,
+        )
+        if key in self.bins:
+            b = self.bins[key]
+            b.sample, b.replaced_at = light, self.n_adapt
+        else:
+            self.bins[key] = Bin(key, light, opened_at=self.n_adapt, replaced_at=self.n_adapt)
+        self.stats.put(key, stats, accumulate)
+        self.bins[key].rmse_pct = self.stats.rmse_pct_of(key, theta_of(self.w, self.b))
+
     def _store(self, sample: Sample) -> str | None:
         return self.strategy.store(self, sample)
 
     def score_bins(self) -> None:
         """Every bin's RMSE under the current head (Algorithm 1's full evaluation)."""
-        for key, rmse in self._eval.rmse(self.w, self.b).items():
+        scores = (
+            self.stats.rmse_pct(theta_of(self.w, self.b))
+            if self.stats is not None
+            else self._eval.rmse(self.w, self.b)
+        )
+        for key, rmse in scores.items():
             self.bins[key].rmse_pct = rmse
 
     def rank_bins(self, current_key: str | None) -> list[Bin]:
@@ -519,11 +547,6 @@ class SideAdapter:
         replay = self._select_replay(key, sample.task)
         for b in replay:
             b.replays += 1
-        # no_replay_matched: the current data repeated, one copy per replay slot;
-        # oracle_replay: copies fill the slots no other task's sample could take.
-        copies = self.strategy.copies(self, len(replay))
-        feats = np.concatenate([sample.features] * copies + [b.sample.features for b in replay])
-        targets = np.concatenate([sample.targets] * copies + [b.sample.targets for b in replay])
         saved = (
             self.w.copy(),
             self.b.copy(),
@@ -534,7 +557,7 @@ class SideAdapter:
         t_before = self._t
         # Overflow here is caught by the finiteness check below, not by warnings.
         with np.errstate(all="ignore"):
-            loss = self._train(np.asarray(feats, dtype=np.float64), targets)
+            loss, train_samples = self.strategy.fit(self, sample, key, replay)
         steps = self._t - t_before
         accepted = bool(np.all(np.isfinite(self.w)) and np.all(np.isfinite(self.b)))
         if not accepted:
@@ -549,12 +572,21 @@ class SideAdapter:
             bins=self.strategy.buffered(self),
             replayed=[b.key for b in replay],
             replayed_tasks=[b.sample.task for b in replay],
-            train_samples=len(feats),
+            train_samples=train_samples,
             loss=loss,
             bin_rmse_pct={b.key: b.rmse_pct for b in self.bins.values()},
             steps=steps,
             current_rmse_pct=current_rmse,
         )
+
+    def train_adam(self, sample: Sample, replay: list[Bin], copies: int) -> tuple[float, int]:
+        """The paper's training: Adam over ``copies`` of the current cycles and the
+        replayed bins' samples; (last batch's loss, training samples)."""
+        # no_replay_matched: the current data repeated, one copy per replay slot;
+        # oracle_replay: copies fill the slots no other task's sample could take.
+        feats = np.concatenate([sample.features] * copies + [b.sample.features for b in replay])
+        targets = np.concatenate([sample.targets] * copies + [b.sample.targets for b in replay])
+        return self._train(np.asarray(feats, dtype=np.float64), targets), len(feats)
 
     def _train(self, feats: FloatArray, targets: FloatArray) -> float:
         """Adam on the head, minibatches of ``batch_size``; returns the last batch's loss.
@@ -687,11 +719,12 @@ class SideAdapter:
 
     def bin_table(self) -> list[dict[str, Any]]:
         """Bins for display and recording: key, latent, current RMSE, task (post hoc)."""
+        by_stats = self.stats.rmse_pct(theta_of(self.w, self.b)) if self.stats is not None else {}
         return [
             {
                 "key": b.key,
                 "latent": [float(v) for v in b.sample.latent],
-                "rmse_pct": float(self.rmse(b.sample)),
+                "rmse_pct": by_stats[b.key] if b.key in by_stats else float(self.rmse(b.sample)),
                 "task": b.sample.task,
                 "replays": b.replays,
             }

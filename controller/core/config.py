@@ -107,7 +107,19 @@ class AdaptationConfig:
     gate: bool = False
     #: The gate's floor (%): the paper's rmse_low_pct, below which a bin is not replayed.
     gate_floor_pct: float = 2.5
+    #: manifold_ridge's proximal weight: λ = ridge_alpha × mean diag(X̃ᵀX̃) of the
+    #: solve's data. Both set by the able-bodied rule, never on patients:
+    #: ``hipexo fit-ridge-alpha --out configs/models/ridge_alpha.json``
+    #: (controller/research/training.py fit_ridge_alpha).
+    ridge_alpha: float = 0.01
+    #: manifold_ridge: a bin's statistics hold "all" the cycles that fell in it (its
+    #: average, at one update's weight) or only its "newest" two.
+    ridge_history: str = "all"
     seed: int = 0
+
+
+#: Values of ``adaptation.ridge_history``.
+RIDGE_HISTORIES = ("newest", "all")
 
 
 @dataclass(frozen=True)
@@ -473,6 +485,13 @@ def validate(cfg: Config) -> None:
         raise ConfigError("adaptation.replay_k >= 0, trigger and cycles_per_update >= 1")
     if ad.grid_pc <= 0 or ad.grid_duration_s <= 0:
         raise ConfigError("adaptation grid intervals must be positive")
+    if not ad.ridge_alpha > 0:
+        raise ConfigError(f"adaptation.ridge_alpha must be positive, got {ad.ridge_alpha}")
+    if ad.ridge_history not in RIDGE_HISTORIES:
+        raise ConfigError(
+            f"adaptation.ridge_history must be one of {', '.join(RIDGE_HISTORIES)}, "
+            f"got {ad.ridge_history!r}"
+        )
 
 
 def _validate_realtime(c: ControlConfig) -> None:

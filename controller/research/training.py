@@ -425,3 +425,89 @@ def write_heel_strike_offset(
     }
     write_json(Path(out_dir) / HEEL_STRIKE_OFFSET_FILE, result)
     return fit
+
+
+# --- manifold_ridge's proximal weight ----------------------------------------------------
+#: The ``ridge_alpha`` values :func:`fit_ridge_alpha` tries: a factor of ~3 apart over
+#: five decades, around the issue's prototype (0.01).
+RIDGE_ALPHA_GRID = (1.0, 0.3, 0.1, 0.03, 0.01, 0.003, 1e-3, 3e-4, 1e-4, 3e-5, 1e-5)
+#: :func:`fit_ridge_alpha` takes the largest value scoring within this fraction of the best.
+RIDGE_ALPHA_TOLERANCE = 0.01
+
+
+def fit_ridge_alpha(
+    cfg: Config,
+    models_dir: Path,
+    protocol: Any,
+    subjects: int = 3,
+    grid: Iterable[float] = RIDGE_ALPHA_GRID,
+    histories: Iterable[str] = ("newest", "all"),
+) -> dict[str, Any]:
+    """The rule that sets ``adaptation.ridge_alpha`` and ``ridge_history``, on
+    able-bodied people only.
+
+    The baseline's held-out validation subjects (``VAL_SEED_BASE``: never trained on,
+    never a patient) walk ``protocol`` with the able-bodied population in place of its
+    own; ``manifold_ridge`` streams it at each ``grid`` value and bin history, and the
+    pair is scored by its mean torque RMSE over the two test modes (adaptive and
+    retention, equal weight: the method must both follow and keep). The history with
+    the lowest score wins; its ``alpha`` is the largest within
+    :data:`RIDGE_ALPHA_TOLERANCE` of that history's best score. The curve has a flat
+    bottom towards small values (measured: 0.1 % between 1e-3 and 1e-5), so the plain
+    argmin would sit at whatever edge the grid has; like the one-standard-error rule,
+    this takes the most cautious head (the one that moves least per update) that fits
+    as well. Returns every pair's figures and the choice.
+    """
+    from dataclasses import replace as dc_replace
+
+    from controller.research.evaluation import (
+        Baseline,
+        SubjectOutcome,
+        load_profiles,
+        prepare_subject,
+        run_prepared,
+        summarise,
+    )
+
+    able = dc_replace(protocol, population="able-bodied")
+    baseline = Baseline.load(models_dir)
+    profiles = load_profiles(cfg)
+    prepared = [prepare_subject(able, baseline, VAL_SEED_BASE + i) for i in range(subjects)]
+    rows: dict[str, dict[str, float]] = {}
+    cells = [(h, float(a)) for h in histories for a in grid]
+    for history, alpha in cells:
+        ad = dc_replace(
+            cfg.adaptation, method="manifold_ridge", ridge_alpha=alpha, ridge_history=history
+        )
+        c = dc_replace(cfg, adaptation=ad)
+        outcomes = [
+            SubjectOutcome(
+                p.subject,
+                run_prepared(c, able, baseline, profiles, p, "manifold_ridge"),
+                p.latents,
+                p.simulated_s,
+            )
+            for p in prepared
+        ]
+        m = summarise(outcomes, ["manifold_ridge"], able)["manifold_ridge"]
+        adaptive, retention = m["torque_rmse_nm"], m["retention"]["torque_rmse_nm"]
+        rows[f"{history} {alpha!r}"] = {
+            "adaptive_torque_rmse_nm": adaptive,
+            "retention_torque_rmse_nm": retention,
+            "score": round((adaptive + retention) / 2.0, 5),
+        }
+    lowest = min(rows, key=lambda k: rows[k]["score"])
+    history = lowest.split()[0]
+    within = rows[lowest]["score"] * (1.0 + RIDGE_ALPHA_TOLERANCE)
+    alpha = max(a for h, a in cells if h == history and rows[f"{h} {a!r}"]["score"] <= within)
+    return {
+        "ridge_history": history,
+        "ridge_alpha": alpha,
+        "by_cell": rows,
+        "subjects": [VAL_SEED_BASE + i for i in range(subjects)],
+        "population": "able-bodied (the baseline's validation seeds)",
+        "protocol": able.name,
+        "rule": "score: mean torque RMSE of the adaptive and retention tests; the "
+        "history with the lowest score, the largest alpha within "
+        f"{RIDGE_ALPHA_TOLERANCE:.0%} of its best",
+    }

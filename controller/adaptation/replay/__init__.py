@@ -12,7 +12,9 @@ gate, snapshot); a strategy only decides
   holds;
 - :meth:`ReplayStrategy.gate_served`: whether, for the stability-plasticity gate, the
   stored data of the current cycles is served already;
-- :meth:`ReplayStrategy.buffered`: how many samples it holds (``UpdateResult.bins``).
+- :meth:`ReplayStrategy.buffered`: how many samples it holds (``UpdateResult.bins``);
+- :meth:`ReplayStrategy.fit`: how the head learns from the current and replayed data
+  (Adam for the paper's methods; a closed-form solve for ``manifold_ridge``).
 
 The registry imports no numpy (the CLI builds its help from it); the strategies use
 it where they compute. A strategy keeps no state of its own: the buffers (``bins``, ``reservoir``,
@@ -25,7 +27,7 @@ decorated with :func:`register`, with its ``name`` and the next free ``seed_inde
 generator (``[seed, side, seed_index]``), so it is fixed for good once results exist:
 the methods before the registry were seeded by their place in a tuple, and their
 indices are those places (no_replay 0, manifold_replay 1, random_replay 2,
-task_label_replay 3, no_replay_matched 4, oracle_replay 5).
+task_label_replay 3, no_replay_matched 4, oracle_replay 5; later: manifold_ridge 6).
 """
 
 from __future__ import annotations
@@ -79,6 +81,9 @@ class ReplayStrategy:
     name: ClassVar[str]
     #: Seeds the adapter's random generator; never changes once results exist.
     seed_index: ClassVar[int]
+    #: Whether its bins keep sufficient statistics (``SideAdapter.stats``) in place of
+    #: raw samples.
+    statistics: ClassVar[bool] = False
 
     def key(self, ad: SideAdapter, sample: Sample) -> str:
         """The bin the sample belongs in."""
@@ -109,6 +114,13 @@ class ReplayStrategy:
     def buffered(self, ad: SideAdapter) -> int:
         """Samples held for replay."""
         return len(ad.bins)
+
+    def fit(
+        self, ad: SideAdapter, sample: Sample, key: str | None, replay: list[Bin]
+    ) -> tuple[float, int]:
+        """Train the head on the current cycles (``copies`` of them) and ``replay``;
+        (loss, training samples). The paper's: one Adam pass (``SideAdapter.train_adam``)."""
+        return ad.train_adam(sample, replay, self.copies(ad, len(replay)))
 
 
 #: Method name -> strategy class, in ``seed_index`` order once the package is imported.
