@@ -218,5 +218,5 @@ def proximal_solve(
     lam = alpha * float(np.mean(np.diag(a)[:-1]))
     lam = max(lam, 1e-12)
     m = a + lam * np.eye(p)
-    theta: FloatArray = np.linalg.solve(m, b + lam * theta0)
+    theta: FloatArray = np.asarray(np.linalg.solve(m, b + lam * theta0), dtype=np.float64)
     return theta, lam
