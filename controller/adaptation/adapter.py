@@ -73,12 +73,43 @@ from controller.estimator.phase import cos_sin_from_phase, phase_from_cos_sin, p
 FloatArray = NDArray[np.float64]
 
 SNAPSHOT_MAGIC = b"HIPEXOAS"
-SNAPSHOT_VERSION = 1
+#: 2: compressed, float32 features, statistics bins (SideAdapter.snapshot); 1: before.
+SNAPSHOT_VERSION = 2
+#: The versions :meth:`SideAdapter.restore` reads: a database made before version 2
+#: resumes as it did.
+SNAPSHOT_VERSIONS_READ = (1, 2)
 _HEADER = struct.Struct("<8sI32sQ")  # magic, version, sha256(payload), payload length
 
 
 class SnapshotError(ValueError):
     """A snapshot could not be restored: wrong format, version or checksum."""
+
+
+def _read_snapshot(blob: bytes) -> tuple[dict[str, NDArray[Any]], dict[str, Any]]:
+    """A snapshot's arrays and meta, after checking header, version and checksum."""
+    if len(blob) < _HEADER.size:
+        raise SnapshotError("snapshot is too short to hold a header")
+    magic, version, digest, length = _HEADER.unpack_from(blob)
+    if magic != SNAPSHOT_MAGIC:
+        raise SnapshotError("not a hipexo adaptation snapshot (bad magic bytes)")
+    if version not in SNAPSHOT_VERSIONS_READ:
+        readable = ", ".join(str(v) for v in SNAPSHOT_VERSIONS_READ)
+        raise SnapshotError(
+            f"snapshot format version {version} is not supported (this build reads "
+            f"versions {readable})"
+        )
+    payload = blob[_HEADER.size :]
+    if len(payload) != length or hashlib.sha256(payload).digest() != digest:
+        raise SnapshotError("snapshot checksum mismatch: the data is corrupt or truncated")
+    try:
+        with np.load(io.BytesIO(payload), allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+        meta = json.loads(arrays["meta"].tobytes().decode())
+    except (ValueError, KeyError, OSError, EOFError) as exc:
+        raise SnapshotError(f"snapshot payload unreadable: {exc}") from exc
+    if not isinstance(meta, dict):
+        raise SnapshotError("snapshot payload unreadable: its meta is not an object")
+    return arrays, meta
 
 
 def check_snapshot(blob: bytes) -> int:
@@ -626,7 +657,13 @@ class SideAdapter:
 
     # --- snapshot / restore ---------------------------------------------------------
     def snapshot(self) -> bytes:
-        """The whole state as bytes: format version, SHA-256 checksum, npz payload."""
+        """The whole state as bytes: format version, SHA-256 checksum, compressed npz.
+
+        Version 2: ``np.savez_compressed``; a bin holds its features in float32 (as the
+        adapter holds them) or, for a statistics strategy, no features at all - the
+        statistics buffer (:class:`StatsBuffer`, float32 per bin) is stored once.
+        Version 1 (uncompressed, raw features only) is still read by :meth:`restore`.
+        """
         arrays: dict[str, NDArray[Any]] = {
             "w": self.w,
             "b": self.b,
@@ -637,8 +674,9 @@ class SideAdapter:
         }
         bins_meta = []
         for i, b in enumerate(self.bins.values()):
-            arrays[f"bin{i}_f"] = b.sample.features
-            arrays[f"bin{i}_p"] = b.sample.phase_pct
+            if b.sample.features.size:
+                arrays[f"bin{i}_f"] = np.asarray(b.sample.features, dtype=np.float32)
+                arrays[f"bin{i}_p"] = b.sample.phase_pct
             arrays[f"bin{i}_z"] = b.sample.latent
             bins_meta.append(
                 {
@@ -649,8 +687,12 @@ class SideAdapter:
                     "replays": b.replays,
                 }
             )
+        if self.stats is not None:
+            if list(self.stats.slots) != list(self.bins):
+                raise SnapshotError("statistics and bins disagree: nothing was written")
+            arrays.update(self.stats.state())
         for i, s in enumerate(self.reservoir):
-            arrays[f"res{i}_f"] = s.features
+            arrays[f"res{i}_f"] = np.asarray(s.features, dtype=np.float32)
             arrays[f"res{i}_p"] = s.phase_pct
             arrays[f"res{i}_z"] = s.latent
         meta = {
@@ -667,33 +709,25 @@ class SideAdapter:
         }
         arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
         buf = io.BytesIO()
-        np.savez(buf, **arrays)  # type: ignore[arg-type]
+        np.savez_compressed(buf, **arrays)  # type: ignore[arg-type]
         payload = buf.getvalue()
         digest = hashlib.sha256(payload).digest()
         return _HEADER.pack(SNAPSHOT_MAGIC, SNAPSHOT_VERSION, digest, len(payload)) + payload
 
     @classmethod
     def restore(cls, cfg: AdaptationConfig, blob: bytes) -> SideAdapter:
-        """Rebuild an adapter from :meth:`snapshot` bytes; refuses anything corrupt."""
-        if len(blob) < _HEADER.size:
-            raise SnapshotError("snapshot is too short to hold a header")
-        magic, version, digest, length = _HEADER.unpack_from(blob)
-        if magic != SNAPSHOT_MAGIC:
-            raise SnapshotError("not a hipexo adaptation snapshot (bad magic bytes)")
-        if version != SNAPSHOT_VERSION:
-            raise SnapshotError(
-                f"snapshot format version {version} is not supported (this build reads "
-                f"version {SNAPSHOT_VERSION})"
-            )
-        payload = blob[_HEADER.size :]
-        if len(payload) != length or hashlib.sha256(payload).digest() != digest:
-            raise SnapshotError("snapshot checksum mismatch: the data is corrupt or truncated")
+        """Rebuild an adapter from :meth:`snapshot` bytes (this version or an older one
+        in :data:`SNAPSHOT_VERSIONS_READ`); refuses anything corrupt."""
+        arrays, meta = _read_snapshot(blob)
         try:
-            with np.load(io.BytesIO(payload), allow_pickle=False) as z:
-                arrays = {k: z[k] for k in z.files}
-            meta = json.loads(arrays["meta"].tobytes().decode())
-        except (ValueError, KeyError, OSError) as exc:
+            return cls._from_arrays(cfg, arrays, meta)
+        except (ValueError, KeyError, TypeError) as exc:
             raise SnapshotError(f"snapshot payload unreadable: {exc}") from exc
+
+    @classmethod
+    def _from_arrays(
+        cls, cfg: AdaptationConfig, arrays: dict[str, NDArray[Any]], meta: dict[str, Any]
+    ) -> SideAdapter:
         ad = cls(cfg, arrays["w"], arrays["b"], method=meta["method"], side=meta["side"])
         ad._m = [arrays["m_w"].copy(), arrays["m_b"].copy()]
         ad._v = [arrays["v_w"].copy(), arrays["v_b"].copy()]
@@ -704,12 +738,22 @@ class SideAdapter:
             meta["seen"],
         )
         ad.task_seen = {str(k): int(v) for k, v in meta.get("task_seen", {}).items()}
+        channels = ad.w.shape[1]
         for i, bm in enumerate(meta["bins"]):
-            s = Sample(arrays[f"bin{i}_f"], arrays[f"bin{i}_p"], arrays[f"bin{i}_z"], bm["task"])
-            ad._eval.put(bm["key"], s)
+            if f"bin{i}_f" in arrays:
+                s = Sample(
+                    arrays[f"bin{i}_f"], arrays[f"bin{i}_p"], arrays[f"bin{i}_z"], bm["task"]
+                )
+                ad._eval.put(bm["key"], s)
+            else:
+                empty = np.empty((0, channels), dtype=np.float32)
+                s = Sample(empty, np.empty(0), arrays[f"bin{i}_z"], bm["task"])
             ad.bins[bm["key"]] = Bin(
                 bm["key"], s, bm["opened_at"], bm["replaced_at"], replays=bm["replays"]
             )
+        if ad.stats is not None:
+            ad.stats = StatsBuffer.from_state(arrays, list(ad.bins))
+            ad.score_bins()
         for i, task in enumerate(meta["reservoir_tasks"]):
             ad.reservoir.append(
                 Sample(arrays[f"res{i}_f"], arrays[f"res{i}_p"], arrays[f"res{i}_z"], task)

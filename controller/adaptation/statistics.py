@@ -34,7 +34,9 @@ from numpy.typing import NDArray
 FloatArray = NDArray[np.float64]
 
 #: (cos, sin) error norm -> phase (% of the cycle): for a small angle e (rad) on the unit
-#: circle the chord is e, i.e. e * 100 / 2π %.
+#: circle the chord is e, i.e. e * 100 / 2π %. A bin's RMSE from its statistics is this
+#: norm's RMSE: the phase error plus the output's radial error, never below |sin e| (the
+#: nearest point of the ray at angle e), so it never shows a bin better served than it is.
 PCT_PER_RAD = 100.0 / (2.0 * np.pi)
 
 

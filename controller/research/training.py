@@ -435,6 +435,16 @@ RIDGE_ALPHA_GRID = (1.0, 0.3, 0.1, 0.03, 0.01, 0.003, 1e-3, 3e-4, 1e-4, 3e-5, 1e
 RIDGE_ALPHA_TOLERANCE = 0.01
 
 
+def choose_ridge(
+    scores: dict[tuple[str, float], float], tolerance: float = RIDGE_ALPHA_TOLERANCE
+) -> tuple[str, float]:
+    """:func:`fit_ridge_alpha`'s rule on (history, alpha) -> score (lower is better):
+    the history of the lowest score, and its largest alpha within ``tolerance`` of it."""
+    (history, _), best = min(scores.items(), key=lambda kv: kv[1])
+    within = best * (1.0 + tolerance)
+    return history, max(a for (h, a), v in scores.items() if h == history and v <= within)
+
+
 def fit_ridge_alpha(
     cfg: Config,
     models_dir: Path,
@@ -496,10 +506,7 @@ def fit_ridge_alpha(
             "retention_torque_rmse_nm": retention,
             "score": round((adaptive + retention) / 2.0, 5),
         }
-    lowest = min(rows, key=lambda k: rows[k]["score"])
-    history = lowest.split()[0]
-    within = rows[lowest]["score"] * (1.0 + RIDGE_ALPHA_TOLERANCE)
-    alpha = max(a for h, a in cells if h == history and rows[f"{h} {a!r}"]["score"] <= within)
+    history, alpha = choose_ridge({(h, a): rows[f"{h} {a!r}"]["score"] for h, a in cells})
     return {
         "ridge_history": history,
         "ridge_alpha": alpha,
