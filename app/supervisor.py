@@ -232,6 +232,7 @@ class Supervisor:
             seed=seed + trial_id,
             donning=donning,
             heel_strike_calibration=heel_strike_calibration,
+            replay_method=self.cfg.adaptation.method,
         )
         self.latest, self.latest_update = {}, None
         return self.runtime.start(plan, snaps, requested_at=requested_at)

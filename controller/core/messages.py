@@ -246,6 +246,14 @@ class TrialPlan:
     bus: CanConfig | None = None
     #: The device reports the simulated truth (phase, torque) beside its readings.
     has_truth: bool = False
+    #: The method a replay trial runs: the configured ``[adaptation] method`` (a trial
+    #: with replay off runs no_replay).
+    replay_method: str = "manifold_replay"
+
+    @property
+    def method(self) -> str:
+        """The adaptation method this trial runs (the adaptation process's name for it)."""
+        return self.replay_method if self.spec.replay else "no_replay"
 
     @property
     def heel_strikes(self) -> HeelStrikeSource:

@@ -58,7 +58,10 @@ class TrialSpec:
     )
     adapt: bool = option(True, "update the estimator's final layer every third heel strike")
     replay: bool = option(
-        True, "replay the worst-tracked bins of the gait manifold with each update"
+        True,
+        "update with the configured replay method ([adaptation] method, e.g. the "
+        "paper's manifold_replay or manifold_ridge); false: no_replay, the current "
+        "cycles alone",
     )
     heel_strikes: HeelStrikeSource | None = option(
         None,
@@ -95,11 +98,6 @@ class TrialSpec:
         object.__setattr__(self, "note", self.note.strip())
         if not self.adapt:
             object.__setattr__(self, "replay", False)  # nothing is replayed without updates
-
-    @property
-    def method(self) -> str:
-        """The adaptation's replay method, as the adaptation process names it."""
-        return "manifold_replay" if self.replay else "no_replay"
 
     @property
     def title(self) -> str:

@@ -563,7 +563,7 @@ def _plan_json(plan: TrialPlan) -> dict[str, Any]:
     return {
         "trial_id": plan.trial_id,
         **plan.spec.record(),
-        "method": plan.spec.method,
+        "method": plan.method,
         "duration_s": plan.duration_s,
         "subject_code": plan.subject_code,
         "session_id": plan.session_id,

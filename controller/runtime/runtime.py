@@ -588,7 +588,7 @@ class Runtime:
                 return self._finish_without_start(trial, TrialState.ABORTED, "e-stop")
             self._check_workers()
             if self.with_adaptation and plan.spec.adapt:
-                self._reset_adaptation(plan.spec.method, snapshots)
+                self._reset_adaptation(plan.method, snapshots)
             t_prep = time.monotonic()
             try:
                 trial.connection = self.device.prepare(plan)
@@ -1002,7 +1002,7 @@ class Runtime:
                     )
                 )
                 snaps = trial.latest_snapshot or trial.snapshots if trial is not None else None
-                method = trial.plan.spec.method if trial is not None else "manifold_replay"
+                method = trial.plan.method if trial is not None else self.cfg.adaptation.method
                 try:
                     self._start_adaptation(snaps, method)
                 except Exception:

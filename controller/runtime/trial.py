@@ -49,6 +49,7 @@ class HeadlessTrial:
             population=self.population,
             subject_seed=self.subject_seed,
             seed=self.seed,
+            replay_method=cfg.adaptation.method,
         )
 
 
