@@ -111,6 +111,7 @@ def test_the_replay_registry_is_the_one_list_of_methods() -> None:
         "task_label_replay": 3,
         "no_replay_matched": 4,
         "oracle_replay": 5,
+        "manifold_ridge": 6,
     }
     assert tuple(seeds) == METHODS == adaptation.METHODS
     assert evaluation.EVAL_METHODS[: len(METHODS)] == METHODS
