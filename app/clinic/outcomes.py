@@ -316,9 +316,21 @@ class OutcomeStore:
                         detail=detail,
                     )
                     db.commit()
-                    return True
             except (OperationalError, DBAPIError) as exc:
                 raise DatabaseUnavailable(describe_db_error(exc)) from None
+            if outcome.snapshots is not None:
+                self._prune(sess.id)
+            return True
+
+    def _prune(self, session_id: int) -> None:
+        """Older snapshots of the visit go once its newest is committed
+        (:func:`crud.prune_snapshots`); a failure only delays that to the next trial."""
+        try:
+            with self.sessions() as db:
+                crud.prune_snapshots(db=db, session_id=session_id)
+                db.commit()
+        except (OperationalError, DBAPIError) as exc:
+            log.warning("visit %d: older snapshots not pruned yet: %s", session_id, exc)
 
     # --- pending outcomes ---------------------------------------------------------------
     def pending(self) -> dict[int, Outcome]:

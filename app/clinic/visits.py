@@ -275,6 +275,14 @@ def foxglove_layout() -> dict[str, Any]:
     }
 
 
+def _pruned_bins(summary: Any) -> int | None:
+    """A trial's bins after its snapshot was pruned (``crud.prune_snapshots``)."""
+    kept = summary.get("replay_bins") if isinstance(summary, dict) else None
+    if isinstance(kept, list) and all(isinstance(v, int) for v in kept):
+        return sum(kept)
+    return None
+
+
 def _num(value: Any) -> float | None:
     if isinstance(value, bool) or not isinstance(value, int | float):
         return None
@@ -706,7 +714,7 @@ class Visits:
             kind=trial_kind(t.assist),
             label_phase_rmse_pct=label_phase,
             torque_label_rmse_nm=label_torque,
-            bins=snap.bins_left + snap.bins_right if snap is not None else None,
+            bins=snap.bins_left + snap.bins_right if snap is not None else _pruned_bins(summary),
         )
 
     def _recorded_torque_rmse(

@@ -543,6 +543,44 @@ def latest_snapshot(*, db: OrmSession, subject_id: int) -> Snapshot | None:
     return db.scalars(stmt).first()
 
 
+def prune_snapshots(*, db: OrmSession, session_id: int) -> list[int]:
+    """Delete the visit's snapshots older than its newest; the ids deleted.
+
+    What a clinician can resume from is kept: the visit's newest snapshot (the next
+    trial of the visit starts from it, a later visit resumes from it) and any snapshot a
+    visit records it resumed from (``restored_snapshot_id``). Call it once the newest is
+    committed, so a failed write never leaves a visit without one. A pruned trial keeps
+    its bin count in its summary (``replay_bins``: left, right) for the visit's history.
+    """
+    session = get_session(db=db, session_id=session_id)
+    snaps = list(
+        db.scalars(
+            select(Snapshot).where(Snapshot.session_id == session.id).order_by(Snapshot.id.desc())
+        )
+    )
+    if len(snaps) < 2:
+        return []
+    resumed = set(
+        db.scalars(
+            select(Session.restored_snapshot_id).where(Session.restored_snapshot_id.is_not(None))
+        )
+    )
+    gone = []
+    for snap in snaps[1:]:
+        if snap.id in resumed:
+            continue
+        trial = db.get(Trial, snap.trial_id) if snap.trial_id is not None else None
+        if trial is not None and "replay_bins" not in (trial.summary or {}):
+            trial.summary = {
+                **(trial.summary or {}),
+                "replay_bins": [snap.bins_left, snap.bins_right],
+            }
+        db.delete(snap)
+        gone.append(snap.id)
+    db.flush()
+    return gone
+
+
 def snapshot_blobs(snapshot: Snapshot) -> list[bytes]:
     """The snapshot's blobs ``[left, right]``, after checking the stored checksum."""
     data = bytes(snapshot.data)
