@@ -635,9 +635,13 @@ def run_bench(
         resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1
     )
     result["bytes_per_bin"] = result["update_latency_ms"]["bytes_per_bin"]
+    from app.bench_storage import bench_storage, storage_table
+
+    result["storage"] = bench_storage(cfg)
     result["figures"] = write_figures(raw, out)
     (out / "bench.json").write_text(json.dumps(result, indent=2) + "\n")
-    (out / "bench.md").write_text(table(result) + figures_md(result["figures"]))
+    md = table(result) + storage_table(result["storage"]) + figures_md(result["figures"])
+    (out / "bench.md").write_text(md)
     return result
 
 

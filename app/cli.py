@@ -326,12 +326,36 @@ def _cmd_trial(args: argparse.Namespace) -> int:
     return 0 if summary["fault"] is None else 1
 
 
+def _cmd_bench_storage(cfg: Any, out: Path) -> int:
+    """``hipexo bench --only storage``: that section alone, written into bench.json
+    beside the others already there (bench_storage.md holds its table)."""
+    import json
+
+    from app.bench_storage import bench_storage, storage_table
+
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "bench.json"
+    try:
+        result = json.loads(path.read_text()) if path.exists() else {}
+    except ValueError:
+        raise UsageError(f"{path} is not JSON: move it away or choose another --out") from None
+    result["storage"] = bench_storage(cfg)
+    path.write_text(json.dumps(result, indent=2) + "\n")
+    md = storage_table(result["storage"])
+    (out / "bench_storage.md").write_text(md)
+    print(md, end="")
+    print(f"wrote {path} (storage)")
+    return 0
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     from app.bench import run_bench
     from controller.core.config import load_config
 
     cfg = load_config(args.config)
     out = Path(args.out)
+    if args.only == "storage":
+        return _cmd_bench_storage(cfg, out)
     result = run_bench(
         cfg,
         out,
@@ -734,6 +758,12 @@ def _add_bench(sub: _Subcommands) -> None:
         help="a trial of S s through hipexo serve under status requests (default 60; 0: not)",
     )
     p.add_argument("--serve-parallel", type=_positive_int, default=200, metavar="N")
+    p.add_argument(
+        "--only",
+        choices=("storage",),
+        default=None,
+        help="measure one section alone and update it in bench.json",
+    )
     p.add_argument("--config", default=None, metavar="FILE.toml")
     p.set_defaults(handler=_cmd_bench)
 

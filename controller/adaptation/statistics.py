@@ -184,7 +184,7 @@ class StatsBuffer:
             "st_yy": self.yy[:m],
             "st_n": self.n[:m],
             "st_up": self.updates[:m],
-            "st_sum_a": self.sum_a,
+            "st_sum_a": self.sum_a[self._iu],  # symmetric: its upper triangle
             "st_sum_b": self.sum_b,
             "st_sum_cn": np.array([self.sum_c, self.sum_n]),
         }
@@ -192,7 +192,8 @@ class StatsBuffer:
     @classmethod
     def from_state(cls, arrays: dict[str, NDArray[Any]], keys: list[str]) -> StatsBuffer:
         """Rebuild from :meth:`state`'s arrays, slot i holding ``keys[i]``."""
-        params = int(arrays["st_sum_a"].shape[0])
+        # T = P(P+1)/2 numbers in the triangle: P from T.
+        params = int(round((np.sqrt(8 * arrays["st_sum_a"].size + 1) - 1) / 2))
         buf = cls(params, capacity=max(16, len(keys)))
         m = len(keys)
         if arrays["st_tri"].shape[0] != m:
@@ -203,7 +204,9 @@ class StatsBuffer:
         buf.n[:m] = arrays["st_n"]
         buf.updates[:m] = arrays["st_up"]
         buf.slots = {k: i for i, k in enumerate(keys)}
-        buf.sum_a = np.array(arrays["st_sum_a"], dtype=np.float64)
+        upper = np.zeros((params, params))
+        upper[buf._iu] = arrays["st_sum_a"]
+        buf.sum_a = upper + np.triu(upper, 1).T
         buf.sum_b = np.array(arrays["st_sum_b"], dtype=np.float64)
         buf.sum_c, buf.sum_n = (float(v) for v in arrays["st_sum_cn"])
         return buf
