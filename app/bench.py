@@ -603,10 +603,12 @@ def run_bench(
     loaded_s: float | None = None,
     serve_s: float = 0.0,
     serve_parallel: int = 200,
+    storage_year: tuple[int, int, int] = (40, 20, 10),
 ) -> dict[str, Any]:
     """Every section; ``load`` CPU hogs for the loaded loop run (0: none), which lasts
     ``loaded_s`` (default: as the idle one); ``serve_s`` > 0 adds a trial through
-    ``hipexo serve`` with ``serve_parallel`` status requests at a time."""
+    ``hipexo serve`` with ``serve_parallel`` status requests at a time; ``storage_year``:
+    bins per side, visits, trials per visit of the storage section's simulated year."""
     out.mkdir(parents=True, exist_ok=True)
     models_dir = cfg.resolve(cfg.paths.models_dir)
     baseline = Baseline.load(models_dir)
@@ -637,7 +639,8 @@ def run_bench(
     result["bytes_per_bin"] = result["update_latency_ms"]["bytes_per_bin"]
     from app.bench_storage import bench_storage, storage_table
 
-    result["storage"] = bench_storage(cfg)
+    bins, visits, trials = storage_year
+    result["storage"] = bench_storage(cfg, bins=bins, visits=visits, trials=trials)
     result["figures"] = write_figures(raw, out)
     (out / "bench.json").write_text(json.dumps(result, indent=2) + "\n")
     md = table(result) + storage_table(result["storage"]) + figures_md(result["figures"])

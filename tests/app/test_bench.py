@@ -30,6 +30,7 @@ def test_bench_writes_every_measure(tmp_path: Path) -> None:
         update_reps=10,
         host_s=2.0,
         start_runs=0,  # the start bench runs a server: hipexo bench does it
+        storage_year=(4, 2, 2),
     )
     r = json.loads((out / "bench.json").read_text())
     for way in ("streaming", "window", "torch"):
@@ -67,6 +68,12 @@ def test_bench_writes_every_measure(tmp_path: Path) -> None:
     # A bin holds two cycles of 80 float32 features: tens of kB.
     assert 20_000 < r["bytes_per_bin"] < 300_000
     assert "| update, cached, K4" in (out / "bench.md").read_text()
+    storage = r["storage"]
+    for key in ("snapshot_bytes_per_bin", "trial_snapshot_kb", "visit_db_mb", "year_db_mb"):
+        assert storage[key] > 0
+    assert (
+        storage["resume_ms"] > 0 and "Storage: a simulated year" in (out / "bench.md").read_text()
+    )
 
 
 def test_cli_bench_refuses_a_bad_length(capsys: pytest.CaptureFixture[str]) -> None:
