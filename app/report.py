@@ -43,6 +43,7 @@ METHOD_COLOURS = {
     "task_label_replay": "#2ca02c",
     "no_replay_matched": "#616161",
     "oracle_replay": "#9467bd",
+    "manifold_ridge": "#d62728",
     "head_lstsq_bound": "#000000",
 }
 #: What each reference method controls for, in report.md's comparison table.
@@ -53,6 +54,8 @@ REFERENCE_NOTES = {
     "task_label_replay": "task labels, each task's newest two cycles only",
     "oracle_replay": "task labels, whole-history reservoir per task, same Adam steps as "
     "no_replay_matched (informed replay, not a bound)",
+    "manifold_ridge": "manifold bins as sufficient statistics, one proximal ridge solve over "
+    "every bin per update (no Adam steps)",
     "head_lstsq_bound": "head fitted offline by least squares on all the patient's labelled "
     "data (the bound of head adaptation; never adapts)",
 }
