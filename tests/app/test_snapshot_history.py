@@ -50,6 +50,14 @@ def _finish(
     return int(trial_id)
 
 
+def _first_visit(sessions: object, code: str) -> tuple[int, int]:
+    with sessions() as db:  # type: ignore[operator]
+        subject = crud.create_subject(db=db, code=code).id
+        visit = crud.create_session(db=db, subject_id=subject).id
+        db.commit()
+    return int(subject), int(visit)
+
+
 def _blobs(n: int) -> tuple[bytes, bytes]:
     cfg = load_config()
     return tuple(a.snapshot() for a in synthetic_adapters(cfg, "manifold_ridge", 3, seed=n))  # type: ignore[return-value]
@@ -57,10 +65,7 @@ def _blobs(n: int) -> tuple[bytes, bytes]:
 
 def test_a_visit_keeps_its_newest_snapshot_and_what_a_visit_resumed_from(clinic) -> None:  # type: ignore[no-untyped-def]
     sessions, outcomes = clinic
-    with sessions() as db:
-        subject = crud.create_subject(db=db, code="P01").id
-        first = crud.create_session(db=db, subject_id=subject).id
-        db.commit()
+    subject, first = _first_visit(sessions, "P01")
     trials = [_finish(sessions, outcomes, first, _blobs(i)) for i in range(3)]
     with sessions() as db:
         kept = list(db.scalars(select(Snapshot)))
@@ -89,10 +94,7 @@ def test_a_visit_keeps_its_newest_snapshot_and_what_a_visit_resumed_from(clinic)
 
 def test_a_snapshot_a_visit_resumed_from_is_never_pruned(clinic) -> None:  # type: ignore[no-untyped-def]
     sessions, outcomes = clinic
-    with sessions() as db:
-        subject = crud.create_subject(db=db, code="P02").id
-        visit = crud.create_session(db=db, subject_id=subject).id
-        db.commit()
+    subject, visit = _first_visit(sessions, "P02")
     _finish(sessions, outcomes, visit, _blobs(0))
     with sessions() as db:
         early = crud.latest_snapshot(db=db, subject_id=subject).id
