@@ -262,3 +262,24 @@ def test_stats_buffer_grows_and_round_trips() -> None:
     theta = theta_of(*_head())
     assert again.rmse_pct(theta) == buf.rmse_pct(theta)
     np.testing.assert_array_equal(again.sum_a, buf.sum_a)
+
+
+def test_a_replay_trial_runs_the_configured_method() -> None:
+    """The clinic's [adaptation] method is what a trial with replay on runs."""
+    from pathlib import Path
+
+    from controller.core.config import load_config
+    from controller.core.spec import TrialSpec
+    from controller.core.tasks import Task
+    from controller.runtime.trial import HeadlessTrial
+
+    cfg = load_config()
+    assert cfg.adaptation.method == "manifold_ridge"  # the clinic's default (README)
+    plan = HeadlessTrial(TrialSpec(Task.LG, 1.0), 10.0).plan(cfg, Path("t.mcap"))
+    assert plan.method == "manifold_ridge"
+    paper = replace(cfg, adaptation=replace(cfg.adaptation, method="manifold_replay"))
+    assert HeadlessTrial(TrialSpec(Task.LG, 1.0), 10.0).plan(paper, Path("t.mcap")).method == (
+        "manifold_replay"
+    )
+    off = HeadlessTrial(TrialSpec(Task.LG, 1.0, replay=False), 10.0).plan(cfg, Path("t.mcap"))
+    assert off.method == "no_replay"
