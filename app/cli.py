@@ -114,6 +114,28 @@ def _cmd_train_baseline(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_fit_ridge_alpha(args: argparse.Namespace) -> int:
+    import json
+
+    from controller.core.config import ConfigError, load_config
+    from controller.research.protocol import load_protocol
+    from controller.research.training import fit_ridge_alpha
+
+    cfg = load_config(args.config)
+    try:
+        protocol = load_protocol(args.protocol, cfg.resolve(cfg.paths.protocols_dir))
+    except ConfigError as exc:
+        raise UsageError(str(exc)) from None
+    res = fit_ridge_alpha(cfg, cfg.resolve(cfg.paths.models_dir), protocol, args.subjects)
+    for cell, row in res["by_cell"].items():
+        print(f"{cell}: score {row['score']:.4f} N·m")
+    print(f"ridge_history = {res['ridge_history']!r}, ridge_alpha = {res['ridge_alpha']!r}")
+    if args.out:
+        Path(args.out).write_text(json.dumps(res, indent=1) + "\n")
+        print(f"wrote {args.out}")
+    return 0
+
+
 def _executor(args: argparse.Namespace) -> Any:
     """The executor that ``--executor``, ``--ray-address`` and ``--workers`` ask for."""
     from app.executors import make_executor
@@ -345,12 +367,36 @@ def _with_events(cfg: Any, path: str, task: str) -> Any:
     return dataclasses.replace(cfg, sim=sim)
 
 
+def _cmd_bench_storage(cfg: Any, out: Path) -> int:
+    """``hipexo bench --only storage``: that section alone, written into bench.json
+    beside the others already there (bench_storage.md holds its table)."""
+    import json
+
+    from app.bench_storage import bench_storage, storage_table
+
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "bench.json"
+    try:
+        result = json.loads(path.read_text()) if path.exists() else {}
+    except ValueError:
+        raise UsageError(f"{path} is not JSON: move it away or choose another --out") from None
+    result["storage"] = bench_storage(cfg)
+    path.write_text(json.dumps(result, indent=2) + "\n")
+    md = storage_table(result["storage"])
+    (out / "bench_storage.md").write_text(md)
+    print(md, end="")
+    print(f"wrote {path} (storage)")
+    return 0
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     from app.bench import run_bench
     from controller.core.config import load_config
 
     cfg = load_config(args.config)
     out = Path(args.out)
+    if args.only == "storage":
+        return _cmd_bench_storage(cfg, out)
     result = run_bench(
         cfg,
         out,
@@ -654,6 +700,18 @@ def _add_train_baseline(sub: _Subcommands) -> None:
     p.set_defaults(handler=_cmd_train_baseline)
 
 
+def _add_fit_ridge_alpha(sub: _Subcommands) -> None:
+    p = sub.add_parser(
+        "fit-ridge-alpha",
+        help="set manifold_ridge's proximal weight on held-out able-bodied subjects",
+    )
+    p.add_argument("--protocol", default="paper", metavar="{paper|FILE.toml}")
+    p.add_argument("--subjects", type=_positive_int, default=3, metavar="N")
+    p.add_argument("--out", default=None, metavar="FILE.json")
+    p.add_argument("--config", default=None, metavar="FILE.toml")
+    p.set_defaults(handler=_cmd_fit_ridge_alpha)
+
+
 def _add_evaluate(sub: _Subcommands) -> None:
     p = sub.add_parser(
         "evaluate", help="run the paper's protocol (or adapt over a recording) and report"
@@ -802,6 +860,12 @@ def _add_bench(sub: _Subcommands) -> None:
         help="a trial of S s through hipexo serve under status requests (default 60; 0: not)",
     )
     p.add_argument("--serve-parallel", type=_positive_int, default=200, metavar="N")
+    p.add_argument(
+        "--only",
+        choices=("storage",),
+        default=None,
+        help="measure one section alone and update it in bench.json",
+    )
     p.add_argument("--config", default=None, metavar="FILE.toml")
     p.set_defaults(handler=_cmd_bench)
 
@@ -944,6 +1008,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _add_simulate(sub)
     _add_train_baseline(sub)
+    _add_fit_ridge_alpha(sub)
     _add_evaluate(sub)
     _add_sweep(sub)
     _add_trial(sub)

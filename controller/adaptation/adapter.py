@@ -66,18 +66,50 @@ from controller.adaptation.replay import Bin as Bin
 from controller.adaptation.replay import Sample as Sample
 from controller.adaptation.replay import strategy
 from controller.adaptation.replay.oracle_replay import ORACLE_TASK_CAPACITY as ORACLE_TASK_CAPACITY
+from controller.adaptation.statistics import Stats, StatsBuffer, theta_of
 from controller.core.config import AdaptationConfig
 from controller.estimator.phase import cos_sin_from_phase, phase_from_cos_sin, phase_rmse_pct
 
 FloatArray = NDArray[np.float64]
 
 SNAPSHOT_MAGIC = b"HIPEXOAS"
-SNAPSHOT_VERSION = 1
+#: 2: compressed, float32 features, statistics bins (SideAdapter.snapshot); 1: before.
+SNAPSHOT_VERSION = 2
+#: The versions :meth:`SideAdapter.restore` reads: a database made before version 2
+#: resumes as it did.
+SNAPSHOT_VERSIONS_READ = (1, 2)
 _HEADER = struct.Struct("<8sI32sQ")  # magic, version, sha256(payload), payload length
 
 
 class SnapshotError(ValueError):
     """A snapshot could not be restored: wrong format, version or checksum."""
+
+
+def _read_snapshot(blob: bytes) -> tuple[dict[str, NDArray[Any]], dict[str, Any]]:
+    """A snapshot's arrays and meta, after checking header, version and checksum."""
+    if len(blob) < _HEADER.size:
+        raise SnapshotError("snapshot is too short to hold a header")
+    magic, version, digest, length = _HEADER.unpack_from(blob)
+    if magic != SNAPSHOT_MAGIC:
+        raise SnapshotError("not a hipexo adaptation snapshot (bad magic bytes)")
+    if version not in SNAPSHOT_VERSIONS_READ:
+        readable = ", ".join(str(v) for v in SNAPSHOT_VERSIONS_READ)
+        raise SnapshotError(
+            f"snapshot format version {version} is not supported (this build reads "
+            f"versions {readable})"
+        )
+    payload = blob[_HEADER.size :]
+    if len(payload) != length or hashlib.sha256(payload).digest() != digest:
+        raise SnapshotError("snapshot checksum mismatch: the data is corrupt or truncated")
+    try:
+        with np.load(io.BytesIO(payload), allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+        meta = json.loads(arrays["meta"].tobytes().decode())
+    except (ValueError, KeyError, OSError, EOFError) as exc:
+        raise SnapshotError(f"snapshot payload unreadable: {exc}") from exc
+    if not isinstance(meta, dict):
+        raise SnapshotError("snapshot payload unreadable: its meta is not an object")
+    return arrays, meta
 
 
 def check_snapshot(blob: bytes) -> int:
@@ -416,6 +448,10 @@ class SideAdapter:
         self.task_seen: dict[str, int] = {}
         self.rng = np.random.default_rng([cfg.seed, side, self.strategy.seed_index])
         self._eval = _EvalSet(self.w.shape[1])
+        #: The bins' sufficient statistics (strategies with ``statistics``, e.g.
+        #: manifold_ridge), and those of the cycles of the update in progress.
+        self.stats = StatsBuffer(self.w.shape[1] + 1) if self.strategy.statistics else None
+        self.current_stats: Stats | None = None
         #: Rank bins incrementally (exact within a bounded re-scoring; _EvalSet's doc);
         #: False ranks every bin afresh each update, as Algorithm 1 is written.
         self.incremental = True
@@ -445,12 +481,35 @@ class SideAdapter:
             self.bins[key] = Bin(key, sample, opened_at=self.n_adapt, replaced_at=self.n_adapt)
         self._eval.put(key, sample)
 
+    def put_stats_bin(self, key: str, sample: Sample, stats: Stats, accumulate: bool) -> None:
+        """Open bin ``key`` or give it new data, as statistics (the bin's sample keeps
+        the newest cycles' latent and task, no features)."""
+        assert self.stats is not None
+        light = Sample(
+            np.empty((0, self.w.shape[1]), dtype=np.float32),
+            np.empty(0),
+            sample.latent,
+            sample.task,
+        )
+        if key in self.bins:
+            b = self.bins[key]
+            b.sample, b.replaced_at = light, self.n_adapt
+        else:
+            self.bins[key] = Bin(key, light, opened_at=self.n_adapt, replaced_at=self.n_adapt)
+        self.stats.put(key, stats, accumulate)
+        self.bins[key].rmse_pct = self.stats.rmse_pct_of(key, theta_of(self.w, self.b))
+
     def _store(self, sample: Sample) -> str | None:
         return self.strategy.store(self, sample)
 
     def score_bins(self) -> None:
         """Every bin's RMSE under the current head (Algorithm 1's full evaluation)."""
-        for key, rmse in self._eval.rmse(self.w, self.b).items():
+        scores = (
+            self.stats.rmse_pct(theta_of(self.w, self.b))
+            if self.stats is not None
+            else self._eval.rmse(self.w, self.b)
+        )
+        for key, rmse in scores.items():
             self.bins[key].rmse_pct = rmse
 
     def rank_bins(self, current_key: str | None) -> list[Bin]:
@@ -519,11 +578,6 @@ class SideAdapter:
         replay = self._select_replay(key, sample.task)
         for b in replay:
             b.replays += 1
-        # no_replay_matched: the current data repeated, one copy per replay slot;
-        # oracle_replay: copies fill the slots no other task's sample could take.
-        copies = self.strategy.copies(self, len(replay))
-        feats = np.concatenate([sample.features] * copies + [b.sample.features for b in replay])
-        targets = np.concatenate([sample.targets] * copies + [b.sample.targets for b in replay])
         saved = (
             self.w.copy(),
             self.b.copy(),
@@ -534,7 +588,7 @@ class SideAdapter:
         t_before = self._t
         # Overflow here is caught by the finiteness check below, not by warnings.
         with np.errstate(all="ignore"):
-            loss = self._train(np.asarray(feats, dtype=np.float64), targets)
+            loss, train_samples = self.strategy.fit(self, sample, key, replay)
         steps = self._t - t_before
         accepted = bool(np.all(np.isfinite(self.w)) and np.all(np.isfinite(self.b)))
         if not accepted:
@@ -549,12 +603,21 @@ class SideAdapter:
             bins=self.strategy.buffered(self),
             replayed=[b.key for b in replay],
             replayed_tasks=[b.sample.task for b in replay],
-            train_samples=len(feats),
+            train_samples=train_samples,
             loss=loss,
             bin_rmse_pct={b.key: b.rmse_pct for b in self.bins.values()},
             steps=steps,
             current_rmse_pct=current_rmse,
         )
+
+    def train_adam(self, sample: Sample, replay: list[Bin], copies: int) -> tuple[float, int]:
+        """The paper's training: Adam over ``copies`` of the current cycles and the
+        replayed bins' samples; (last batch's loss, training samples)."""
+        # no_replay_matched: the current data repeated, one copy per replay slot;
+        # oracle_replay: copies fill the slots no other task's sample could take.
+        feats = np.concatenate([sample.features] * copies + [b.sample.features for b in replay])
+        targets = np.concatenate([sample.targets] * copies + [b.sample.targets for b in replay])
+        return self._train(np.asarray(feats, dtype=np.float64), targets), len(feats)
 
     def _train(self, feats: FloatArray, targets: FloatArray) -> float:
         """Adam on the head, minibatches of ``batch_size``; returns the last batch's loss.
@@ -594,7 +657,13 @@ class SideAdapter:
 
     # --- snapshot / restore ---------------------------------------------------------
     def snapshot(self) -> bytes:
-        """The whole state as bytes: format version, SHA-256 checksum, npz payload."""
+        """The whole state as bytes: format version, SHA-256 checksum, compressed npz.
+
+        Version 2: ``np.savez_compressed``; a bin holds its features in float32 (as the
+        adapter holds them) or, for a statistics strategy, no features at all - the
+        statistics buffer (:class:`StatsBuffer`, float32 per bin) is stored once.
+        Version 1 (uncompressed, raw features only) is still read by :meth:`restore`.
+        """
         arrays: dict[str, NDArray[Any]] = {
             "w": self.w,
             "b": self.b,
@@ -605,8 +674,9 @@ class SideAdapter:
         }
         bins_meta = []
         for i, b in enumerate(self.bins.values()):
-            arrays[f"bin{i}_f"] = b.sample.features
-            arrays[f"bin{i}_p"] = b.sample.phase_pct
+            if b.sample.features.size:
+                arrays[f"bin{i}_f"] = np.asarray(b.sample.features, dtype=np.float32)
+                arrays[f"bin{i}_p"] = b.sample.phase_pct
             arrays[f"bin{i}_z"] = b.sample.latent
             bins_meta.append(
                 {
@@ -617,8 +687,12 @@ class SideAdapter:
                     "replays": b.replays,
                 }
             )
+        if self.stats is not None:
+            if list(self.stats.slots) != list(self.bins):
+                raise SnapshotError("statistics and bins disagree: nothing was written")
+            arrays.update(self.stats.state())
         for i, s in enumerate(self.reservoir):
-            arrays[f"res{i}_f"] = s.features
+            arrays[f"res{i}_f"] = np.asarray(s.features, dtype=np.float32)
             arrays[f"res{i}_p"] = s.phase_pct
             arrays[f"res{i}_z"] = s.latent
         meta = {
@@ -635,33 +709,25 @@ class SideAdapter:
         }
         arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
         buf = io.BytesIO()
-        np.savez(buf, **arrays)  # type: ignore[arg-type]
+        np.savez_compressed(buf, **arrays)  # type: ignore[arg-type]
         payload = buf.getvalue()
         digest = hashlib.sha256(payload).digest()
         return _HEADER.pack(SNAPSHOT_MAGIC, SNAPSHOT_VERSION, digest, len(payload)) + payload
 
     @classmethod
     def restore(cls, cfg: AdaptationConfig, blob: bytes) -> SideAdapter:
-        """Rebuild an adapter from :meth:`snapshot` bytes; refuses anything corrupt."""
-        if len(blob) < _HEADER.size:
-            raise SnapshotError("snapshot is too short to hold a header")
-        magic, version, digest, length = _HEADER.unpack_from(blob)
-        if magic != SNAPSHOT_MAGIC:
-            raise SnapshotError("not a hipexo adaptation snapshot (bad magic bytes)")
-        if version != SNAPSHOT_VERSION:
-            raise SnapshotError(
-                f"snapshot format version {version} is not supported (this build reads "
-                f"version {SNAPSHOT_VERSION})"
-            )
-        payload = blob[_HEADER.size :]
-        if len(payload) != length or hashlib.sha256(payload).digest() != digest:
-            raise SnapshotError("snapshot checksum mismatch: the data is corrupt or truncated")
+        """Rebuild an adapter from :meth:`snapshot` bytes (this version or an older one
+        in :data:`SNAPSHOT_VERSIONS_READ`); refuses anything corrupt."""
+        arrays, meta = _read_snapshot(blob)
         try:
-            with np.load(io.BytesIO(payload), allow_pickle=False) as z:
-                arrays = {k: z[k] for k in z.files}
-            meta = json.loads(arrays["meta"].tobytes().decode())
-        except (ValueError, KeyError, OSError) as exc:
+            return cls._from_arrays(cfg, arrays, meta)
+        except (ValueError, KeyError, TypeError) as exc:
             raise SnapshotError(f"snapshot payload unreadable: {exc}") from exc
+
+    @classmethod
+    def _from_arrays(
+        cls, cfg: AdaptationConfig, arrays: dict[str, NDArray[Any]], meta: dict[str, Any]
+    ) -> SideAdapter:
         ad = cls(cfg, arrays["w"], arrays["b"], method=meta["method"], side=meta["side"])
         ad._m = [arrays["m_w"].copy(), arrays["m_b"].copy()]
         ad._v = [arrays["v_w"].copy(), arrays["v_b"].copy()]
@@ -672,12 +738,22 @@ class SideAdapter:
             meta["seen"],
         )
         ad.task_seen = {str(k): int(v) for k, v in meta.get("task_seen", {}).items()}
+        channels = ad.w.shape[1]
         for i, bm in enumerate(meta["bins"]):
-            s = Sample(arrays[f"bin{i}_f"], arrays[f"bin{i}_p"], arrays[f"bin{i}_z"], bm["task"])
-            ad._eval.put(bm["key"], s)
+            if f"bin{i}_f" in arrays:
+                s = Sample(
+                    arrays[f"bin{i}_f"], arrays[f"bin{i}_p"], arrays[f"bin{i}_z"], bm["task"]
+                )
+                ad._eval.put(bm["key"], s)
+            else:
+                empty = np.empty((0, channels), dtype=np.float32)
+                s = Sample(empty, np.empty(0), arrays[f"bin{i}_z"], bm["task"])
             ad.bins[bm["key"]] = Bin(
                 bm["key"], s, bm["opened_at"], bm["replaced_at"], replays=bm["replays"]
             )
+        if ad.stats is not None:
+            ad.stats = StatsBuffer.from_state(arrays, list(ad.bins))
+            ad.score_bins()
         for i, task in enumerate(meta["reservoir_tasks"]):
             ad.reservoir.append(
                 Sample(arrays[f"res{i}_f"], arrays[f"res{i}_p"], arrays[f"res{i}_z"], task)
@@ -687,11 +763,12 @@ class SideAdapter:
 
     def bin_table(self) -> list[dict[str, Any]]:
         """Bins for display and recording: key, latent, current RMSE, task (post hoc)."""
+        by_stats = self.stats.rmse_pct(theta_of(self.w, self.b)) if self.stats is not None else {}
         return [
             {
                 "key": b.key,
                 "latent": [float(v) for v in b.sample.latent],
-                "rmse_pct": float(self.rmse(b.sample)),
+                "rmse_pct": by_stats[b.key] if b.key in by_stats else float(self.rmse(b.sample)),
                 "task": b.sample.task,
                 "replays": b.replays,
             }
