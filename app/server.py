@@ -12,6 +12,8 @@ from __future__ import annotations
 import logging
 import math
 import os
+import signal
+import threading
 from collections.abc import AsyncIterator, Callable
 from contextlib import AbstractAsyncContextManager, asynccontextmanager
 from typing import Any
@@ -318,6 +320,22 @@ class PortDispatch:
             await self.api(scope, receive, send)
 
 
+def _exit_cleanly_on_sigterm() -> None:
+    """SIGTERM ends the process through Python's exit, not the signal's default action.
+
+    uvicorn catches SIGTERM while it serves and, once it has shut down, raises it again
+    under the handler that was there before. Under the default handler that kills the
+    process, so no ``atexit`` hook runs: multiprocessing never unlinks the semaphores of
+    the runtime's queues and its resource tracker warns of them ("leaked semaphore
+    objects") at every stop. A handler that raises SystemExit lets the exit run."""
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _raise_exit)
+
+
+def _raise_exit(_signum: int, _frame: object) -> None:
+    raise SystemExit(0)
+
+
 def serve(settings: Settings) -> None:
     import uvicorn
 
@@ -369,6 +387,7 @@ def serve(settings: Settings) -> None:
         f"{token_file}: 'Authorization: Bearer <token>'",
         flush=True,
     )
+    _exit_cleanly_on_sigterm()
     try:
         uvicorn.Server(config).run(sockets=sockets)
     finally:

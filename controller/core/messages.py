@@ -246,6 +246,9 @@ class TrialPlan:
     bus: CanConfig | None = None
     #: The device reports the simulated truth (phase, torque) beside its readings.
     has_truth: bool = False
+    #: The bus outlives the trial (set by the runtime from its device): the controller
+    #: process keeps it open between trials (controller.hardware.continuity.BusKeeper).
+    keep_bus: bool = True
 
     @property
     def heel_strikes(self) -> HeelStrikeSource:

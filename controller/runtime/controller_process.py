@@ -223,6 +223,8 @@ def run_plan(
     t_begin = time.monotonic()
     timing: dict[str, float] = {"queued_ms": round((t_begin - cmd.requested_at) * 1e3, 1)}
     continuity: PositionContinuity | None = None
+    if not plan.keep_bus:
+        keeper = None  # a device that ends with the trial: its bus is closed with it
     if keeper is not None:
         bus, continuity = keeper.take(bus_cfg)
     else:

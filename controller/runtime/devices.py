@@ -59,6 +59,11 @@ class Connection:
     has_truth: bool
     #: The simulated patient's standing hip angles (deg), for zeroing in simulation.
     standing_deg: tuple[float, float] | None = None
+    #: Whether the bus is still there after the trial (a lab's bus), so the controller
+    #: process keeps it open and its motors asked between trials; False for a device
+    #: that ends with its trial (the simulated exoskeleton), whose kept socket would only
+    #: fail with EPIPE once the device has gone.
+    outlives_trial: bool = True
 
 
 class DeviceLink(Protocol):

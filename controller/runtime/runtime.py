@@ -628,7 +628,13 @@ class Runtime:
 
     def _with_connection(self, plan: TrialPlan, trial: _Trial) -> TrialPlan:
         assert trial.connection is not None
-        return replace(plan, bus=trial.connection.bus, has_truth=trial.connection.has_truth)
+        connection = trial.connection
+        return replace(
+            plan,
+            bus=connection.bus,
+            has_truth=connection.has_truth,
+            keep_bus=connection.outlives_trial,
+        )
 
     def _check_workers(self) -> None:
         if self.controller.process is None or not self.controller.process.is_alive():

@@ -152,7 +152,8 @@ class SimLink:
         bus = CanConfig(
             "socketcand", spec.channel, options={"host": spec.host, "port": int(msg["port"])}
         )
-        return Connection(bus, has_truth=True)
+        # The device process ends with the trial: its bus is not kept between trials.
+        return Connection(bus, has_truth=True, outlives_trial=False)
 
     def watchdog_trips(self) -> list[dict[str, Any]]:
         """The active device's motor watchdog trips so far (never waits)."""
