@@ -380,6 +380,47 @@ def _data_dir_and_url(args: argparse.Namespace) -> tuple[Path, str]:
     return data_dir, url
 
 
+def _cmd_report(args: argparse.Namespace) -> int:
+    """The visit report of ``--session``, read beside a running server (read-only)."""
+    from app.clinic.recordings import RecordingStore
+    from app.clinic.visits import Visits
+    from app.db import crud
+    from app.db.engine import make_engine, make_session_factory
+    from app.settings import profiles_reference
+    from controller.core.config import load_config
+
+    data_dir, url = _data_dir_and_url(args)
+    if not os.environ.get("HIPEXO_DATABASE_URL") and not (data_dir / "hipexo.db").is_file():
+        raise UsageError(f"no database in {data_dir}: give the --data-dir that hipexo serve uses")
+    cfg = load_config(args.config)
+    engine = make_engine(url, read_only=True)
+    try:
+        visits = Visits(
+            make_session_factory(engine),
+            RecordingStore(data_dir / "recordings"),
+            lambda: None,
+            data_dir / "exports",
+            profiles_reference(cfg),
+            rate_hz=cfg.control.rate_hz,
+            config=cfg,
+        )
+        try:
+            made = visits.visit_report(args.session)
+        except crud.NotFound as exc:
+            raise UsageError(
+                f"session {args.session} does not exist in {url} ({exc.message})"
+            ) from None
+    finally:
+        engine.dispose()
+    out = Path(args.out)
+    out.write_bytes(made.pdf)
+    print(f"wrote {out}: the visit report of session {args.session} ({made.filename})")
+    if args.html:
+        Path(args.html).write_text(made.html, encoding="utf-8")
+        print(f"wrote {args.html}: the same as HTML")
+    return 0
+
+
 def _cmd_backup(args: argparse.Namespace) -> int:
     from app.db.backup import BackupError, backup
 
@@ -734,6 +775,16 @@ def _add_backup(sub: _Subcommands) -> None:
     p.set_defaults(handler=_cmd_backup)
 
 
+def _add_report(sub: _Subcommands) -> None:
+    p = sub.add_parser("report", help="a visit's report as PDF (read-only; works while serve runs)")
+    p.add_argument("--session", type=_positive_int, required=True, metavar="N")
+    p.add_argument("--out", required=True, metavar="FILE.pdf")
+    p.add_argument("--html", default=None, metavar="FILE.html", help="also write it as HTML")
+    p.add_argument("--data-dir", default=None, metavar="DIR", help="as for serve")
+    p.add_argument("--config", default=None, metavar="FILE", help="as for serve")
+    p.set_defaults(handler=_cmd_report)
+
+
 def _add_restore(sub: _Subcommands) -> None:
     p = sub.add_parser("restore", help="restore a backup archive into an empty data dir")
     p.add_argument("file", metavar="FILE.tar")
@@ -830,6 +881,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_bench(sub)
     _add_serve(sub)
     _add_backup(sub)
+    _add_report(sub)
     _add_restore(sub)
     _add_soak(sub)
     _add_recover(sub)

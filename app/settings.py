@@ -87,9 +87,13 @@ class Settings:
 
 def torque_reference(settings: Settings) -> Callable[[str, float, NDArray[np.float64]], Any]:
     """The controller's assistance profiles as a reference torque (for tracking errors)."""
+    return profiles_reference(settings.config)
+
+
+def profiles_reference(cfg: Config) -> Callable[[str, float, NDArray[np.float64]], Any]:
+    """:func:`torque_reference` of a configuration (``hipexo report`` has no Settings)."""
     from controller.control.torque import TorqueProfiles
 
-    cfg = settings.config
     profiles = TorqueProfiles.load(
         cfg.resolve(cfg.paths.torque_profiles_dir), cfg.control.torque_limit_nm
     )

@@ -53,6 +53,7 @@ class Clinic(Visits):
             running_trial=lambda: supervisor.running_trial,
             exports_dir=exports_dir or store.root.parent / "exports",
             reference=reference,
+            config=supervisor.cfg,
         )
         self.supervisor = supervisor
         self.outcomes = outcomes or OutcomeStore(sessions, store)

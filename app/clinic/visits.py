@@ -27,6 +27,7 @@ from numpy.typing import NDArray
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
+from app.clinic import report
 from app.clinic.outcomes import OutcomeStore
 from app.clinic.recordings import RecordingStore
 from app.db import crud
@@ -34,7 +35,7 @@ from app.db.models import AuditLog, Snapshot, Trial
 from app.db.models import Session as Visit
 from app.settings import DIR_MODE, FILE_MODE
 from controller.adaptation.adapter import SideAdapter, SnapshotError
-from controller.core.config import AdaptationConfig
+from controller.core.config import AdaptationConfig, Config
 from controller.core.messages import SIDES, BinInfo, TrialState, parse_bin_key
 from controller.core.tasks import Task
 from controller.recording.recorder import read_recording
@@ -220,6 +221,16 @@ class ExportFile:
     filename: str
 
 
+def recording_name(subject_code: str, visit_number: int, trial_id: int) -> str:
+    """A recording's name outside the store (downloads, the export): subject code, visit
+    and History's trial number, e.g. ``HEMI-007_visit02_trial04.mcap``."""
+    return f"{subject_code}_visit{visit_number:02d}_trial{trial_id:02d}.mcap"
+
+
+def export_name(subject_code: str, visit_number: int) -> str:
+    return f"{subject_code}_visit{visit_number:02d}.zip"
+
+
 #: A Foxglove layout for the recordings of an export: torque tracking, phase, hip angles,
 #: update latency and the log. Foxglove opens it with "Import layout" (layouts are JSON:
 #: configById panel settings + a split "layout" tree of panel ids).
@@ -361,8 +372,11 @@ class Visits:
         exports_dir: Path,
         reference: TorqueReference | None = None,
         rate_hz: float = 100.0,
+        config: Config | None = None,
     ) -> None:
         self.sessions = sessions
+        #: The configuration in force (its hash goes into the visit report).
+        self.config = config
         self.rate_hz = rate_hz
         self.store = store
         self._running_trial = running_trial
@@ -550,7 +564,8 @@ class Visits:
         session_id: int,
         trial_public: Callable[[Session, Trial], dict[str, Any]] | None = None,
     ) -> ExportFile:
-        """Write the visit's zip (MCAP files, session.json, a Foxglove layout), owner-only.
+        """Write the visit's zip (MCAP files, session.json, a Foxglove layout, the visit
+        report as PDF and HTML), owner-only; an open or a closed visit.
 
         ``trial_public`` renders a trial for session.json (the API passes its TrialPublic;
         by default the trial's columns).
@@ -558,6 +573,7 @@ class Visits:
         """
         self.exports_dir.mkdir(parents=True, exist_ok=True, mode=DIR_MODE)
         self.exports_dir.chmod(DIR_MODE)
+        visit_report = self.visit_report(session_id)  # before the export's audit entry
         with self.sessions() as db:
             sess = crud.get_session(db=db, session_id=session_id)
             subject = crud.get_subject(db=db, subject_id=sess.subject_id)
@@ -568,7 +584,9 @@ class Visits:
                     f"trial {running} is still recording: stop it, then export the visit",
                     field="session_id",
                 )
-            name = f"hipexo-{subject.code}-session-{sess.id}.zip"
+            numbers = [v.id for v in crud.sessions_for_subject(db=db, subject_id=subject.id)]
+            number = numbers.index(sess.id) + 1
+            name = export_name(subject.code, number)
             final = self.exports_dir / name
             tmp = final.with_name(final.name + ".tmp")
             fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, FILE_MODE)
@@ -583,16 +601,16 @@ class Visits:
                         except crud.NotFound:
                             pub["recording_missing"] = True
                         else:
-                            zf.write(path, arcname=f"recordings/{path.name}")
-                            pub["recording_file"] = f"recordings/{path.name}"
+                            arcname = f"recordings/{recording_name(subject.code, number, t.id)}"
+                            zf.write(path, arcname=arcname)
+                            pub["recording_file"] = arcname
                             pub["recording_sha256"] = rec.sha256
                     listing.append(pub)
-                numbers = [v.id for v in crud.sessions_for_subject(db=db, subject_id=subject.id)]
                 bringup = _bringup(db, sess)
                 meta = {
                     "subject_code": subject.code,
                     "session_id": sess.id,
-                    "visit_number": numbers.index(sess.id) + 1,
+                    "visit_number": number,
                     "bringup": {
                         "zero": {
                             "left_deg": bringup.zero_left_deg,
@@ -605,10 +623,14 @@ class Visits:
                     "closed_at": sess.closed_at.isoformat() if sess.closed_at else None,
                     "restored_bins": sess.restored_bins,
                     "foxglove_layout": "foxglove-layout.json",
+                    "report_pdf": visit_report.filename,
+                    "report_html": visit_report.html_filename,
                     "trials": listing,
                 }
                 zf.writestr("session.json", json.dumps(meta, indent=2))
                 zf.writestr("foxglove-layout.json", json.dumps(foxglove_layout(), indent=2))
+                zf.writestr(visit_report.filename, visit_report.pdf)
+                zf.writestr(visit_report.html_filename, visit_report.html)
             os.replace(tmp, final)
             final.chmod(FILE_MODE)
             crud.audit(db=db, action="export", subject_id=subject.id, session_id=sess.id)
@@ -733,6 +755,21 @@ class Visits:
             )
         truth, label = self._torque_rmse[key]
         return (truth if math.isfinite(truth) else None, label if math.isfinite(label) else None)
+
+    def visit_report(self, session_id: int) -> report.VisitReport:
+        """The visit's report: (PDF bytes, the same as HTML text, the PDF's file name);
+        reads only (:mod:`app.clinic.report`). NotFound for a visit that is not there."""
+        return report.build(self, session_id, self.config)
+
+    def recording_download(self, trial_id: int) -> tuple[Path, str]:
+        """A trial's finished recording and the name it is downloaded under
+        (:func:`recording_name`); NotFound while it has none."""
+        path = self.recording_file(trial_id)
+        with self.sessions() as db:
+            trial = crud.get_trial(db=db, trial_id=trial_id)
+            sess = crud.get_session(db=db, session_id=trial.session_id)
+            code = crud.get_subject(db=db, subject_id=sess.subject_id).code
+        return path, recording_name(code, self.visit_number(sess.id), trial_id)
 
     def recording_file(self, trial_id: int) -> Path:
         """The finished recording of a trial (NotFound while it has none)."""

@@ -32,9 +32,21 @@ def _configure_sqlite(dbapi_connection: Any, _record: Any) -> None:
         cursor.close()
 
 
-def make_engine(url: str) -> Engine:
-    """An engine for ``url``; SQLite gets WAL, foreign keys and a busy timeout."""
+def make_engine(url: str, *, read_only: bool = False) -> Engine:
+    """An engine for ``url``; SQLite gets WAL, foreign keys and a busy timeout.
+
+    ``read_only``: the database refuses every write through this engine (a SQLite file
+    opened ``mode=ro``, a PostgreSQL session with ``default_transaction_read_only``), for
+    commands that read beside a running server (``hipexo report``)."""
     parsed = make_url(url)
+    if read_only and parsed.get_backend_name() == "sqlite":
+        ro = parsed.set(database=f"file:{parsed.database}", query={"mode": "ro", "uri": "true"})
+        engine = create_engine(ro, connect_args={"check_same_thread": False})
+        event.listen(engine, "connect", _configure_sqlite)
+        return engine
+    if read_only:
+        options = "-c default_transaction_read_only=on"
+        return create_engine(url, pool_pre_ping=True, connect_args={"options": options})
     if parsed.get_backend_name() == "sqlite":
         # The server hands sessions to worker threads (FastAPI runs sync routes in a pool).
         engine = create_engine(url, connect_args={"check_same_thread": False})

@@ -184,6 +184,14 @@ TOPICS: Final[Mapping[str, TopicSpec]] = MappingProxyType(
 # --------------------------------------------------------------------------- metadata
 
 
+def installed_version() -> str:
+    """The installed hipexo version, or ``"unknown"`` (a source tree not installed)."""
+    try:
+        return importlib_metadata.version("hipexo")
+    except importlib_metadata.PackageNotFoundError:
+        return "unknown"
+
+
 def trial_metadata(
     *,
     subject_code: str,
@@ -199,10 +207,7 @@ def trial_metadata(
     ``software_version`` defaults to the installed hipexo version.
     """
     if software_version is None:
-        try:
-            software_version = importlib_metadata.version("hipexo")
-        except importlib_metadata.PackageNotFoundError:
-            software_version = "unknown"
+        software_version = installed_version()
     config_json = config if isinstance(config, str) else json.dumps(config, sort_keys=True)
     return {
         "subject_code": subject_code,

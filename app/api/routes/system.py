@@ -40,9 +40,10 @@ def status_(state: StateDep) -> dict[str, Any]:
 )
 def download(recording_id: int, db: SessionDep, state: StateDep) -> FileResponse:
     rec = crud.get_recording(db=db, recording_id=recording_id)
-    # Only files inside the recordings folder are ever served.
-    path = state.clinic.store.resolve(rec.path)
     trial = crud.get_trial(db=db, trial_id=rec.trial_id)
+    # Only files inside the recordings folder are ever served, named for the clinic
+    # (subject code, visit, trial: HEMI-007_visit02_trial04.mcap).
+    path, name = state.clinic.recording_download(trial.id)
     crud.audit(db=db, action="download", trial_id=trial.id, session_id=trial.session_id)
     db.commit()
-    return FileResponse(path, media_type="application/octet-stream", filename=path.name)
+    return FileResponse(path, media_type="application/octet-stream", filename=name)
