@@ -210,7 +210,9 @@ def _audit_table(entries: Sequence[AuditLog]) -> Block:
 def _detail(detail: dict[str, Any] | None, limit: int = 90) -> str:
     if not detail:
         return ""
-    text = ", ".join(f"{k} {_value(v)}" for k, v in detail.items() if v not in (None, ""))
+    text = ", ".join(
+        f"{k.replace('_', ' ')} {_value(v)}" for k, v in detail.items() if v not in (None, "")
+    )
     return text if len(text) <= limit else text[: limit - 1] + "…"
 
 

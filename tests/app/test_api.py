@@ -66,6 +66,8 @@ def test_unknown_ids_are_404_and_bad_trial_bodies_name_the_field(client: TestCli
         "/api/trials/99",
         "/api/recordings/99/download",
         "/api/sessions/99/export",
+        "/api/sessions/99/report.pdf",
+        "/api/sessions/99/report.html",
     ):
         assert client.get(url).status_code == 404, url
     assert client.post("/api/subjects/99/sessions", json={}).status_code == 404
@@ -209,3 +211,28 @@ def test_data_written_by_the_server_is_owner_only(tmp_path: Path) -> None:
     assert any(p.suffix == ".zip" for p in found) and any(p.name == "hipexo.db" for p in found)
     for p in found:
         assert stat.S_IMODE(p.stat().st_mode) & 0o077 == 0, (p, oct(p.stat().st_mode))
+
+
+def test_a_closed_visit_exports_and_reports(client: TestClient) -> None:
+    import io
+    import zipfile
+
+    from pypdf import PdfReader
+
+    sid = client.post("/api/subjects", json={"code": "HEMI-007"}).json()["id"]
+    sess = client.post(f"/api/subjects/{sid}/sessions", json={"resume": False}).json()
+    assert client.post(f"/api/sessions/{sess['id']}/close").status_code == 200
+    r = client.get(f"/api/sessions/{sess['id']}/export")  # closed: still exported
+    assert r.status_code == 200, r.text
+    assert 'filename="HEMI-007_visit01.zip"' in r.headers["content-disposition"]
+    names = zipfile.ZipFile(io.BytesIO(r.content)).namelist()
+    assert {"HEMI-007_visit01_report.pdf", "HEMI-007_visit01_report.html"} <= set(names)
+    r = client.get(f"/api/sessions/{sess['id']}/report.pdf")
+    assert r.status_code == 200 and r.headers["content-type"] == "application/pdf"
+    assert 'filename="HEMI-007_visit01_report.pdf"' in r.headers["content-disposition"]
+    text = " ".join(PdfReader(io.BytesIO(r.content)).pages[0].extract_text().split())
+    assert "HEMI-007, visit 1" in text and "No trials in this visit." in text
+    assert "session close api" in text  # who acted: this client, through the API
+    r = client.get(f"/api/sessions/{sess['id']}/report.html")
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/html")
+    assert "<h1>Visit report: HEMI-007, visit 1</h1>" in r.text

@@ -6,7 +6,9 @@ MCAP files written with the project's recorder.
 
 from __future__ import annotations
 
+import html
 import json
+import re
 import stat
 import zipfile
 from collections.abc import Iterator
@@ -101,6 +103,7 @@ def _trial(
     summary: dict[str, object] | None = None,
     record: bool = True,
     assist: bool = True,
+    fault: str | None = None,
 ) -> int:
     with factory() as db:
         spec = TrialSpec(Task.LG, 1.0, assist=assist, heel_strikes=HeelStrikeSource.FORCE_PLATE)
@@ -111,7 +114,9 @@ def _trial(
         _record(store.path_for(trial_id), trial_id)
     if state.final:
         with factory() as db:
-            crud.finish_trial(db=db, trial_id=trial_id, state=state.value, summary=summary)
+            crud.finish_trial(
+                db=db, trial_id=trial_id, state=state.value, summary=summary, fault=fault
+            )
             rec = store.finish(trial_id)
             if rec is not None:
                 crud.add_recording(
@@ -176,7 +181,7 @@ def test_export_holds_finished_recordings_session_json_and_a_layout(
         ("right", False),
     ]
     export = visits.export_session(sess["id"])
-    assert export.filename == f"hipexo-S1-session-{sess['id']}.zip"
+    assert export.filename == "S1_visit01.zip"
     assert stat.S_IMODE(export.path.stat().st_mode) == 0o600
     assert stat.S_IMODE(export.path.parent.stat().st_mode) == 0o700
     with zipfile.ZipFile(export.path) as zf:
@@ -194,8 +199,15 @@ def test_export_holds_finished_recordings_session_json_and_a_layout(
         layout = json.loads(zf.read("foxglove-layout.json"))
         assert layout == foxglove_layout()
         for t in meta["trials"]:
-            assert t["recording_file"] in zf.namelist()
+            # Named for the clinic: subject code, visit, History's trial number.
+            assert t["recording_file"] == f"recordings/S1_visit01_trial{t['id']:02d}.mcap"
             assert zf.read(t["recording_file"])[-8:] == b"\x89MCAP0\r\n"  # finished: footer magic
+        # The visit report rides along, as PDF and as HTML.
+        assert meta["report_pdf"] == "S1_visit01_report.pdf"
+        assert zf.read(meta["report_pdf"]).startswith(b"%PDF-")
+        assert "Visit report: S1, visit 1" in zf.read(meta["report_html"]).decode()
+    path, name = visits.recording_download(ids[1])
+    assert name == f"S1_visit01_trial{ids[1]:02d}.mcap" and path == visits.store.path_for(ids[1])
 
 
 def test_export_is_refused_while_its_trial_records(
@@ -353,3 +365,88 @@ def test_a_damaged_recording_is_a_sentence_not_an_error(
         visits.review(trial_id)
     (visit,) = visits.history(sess["subject_id"])
     assert visit.trials[0].torque_rmse_nm is None
+
+
+# --- the visit report ----------------------------------------------------------------------
+def _pdf_text(pdf: bytes) -> tuple[int, str, str]:
+    """Page count, all text (whitespace collapsed) and the last page's text of a PDF."""
+    import io
+
+    from pypdf import PdfReader
+
+    pages = PdfReader(io.BytesIO(pdf)).pages
+    texts = [" ".join(p.extract_text().split()) for p in pages]
+    return len(pages), " ".join(texts), texts[-1]
+
+
+def test_the_visit_report_says_what_the_database_holds(
+    visits: Visits, factory: sessionmaker[Session]
+) -> None:
+    from app.clinic.report import config_hash
+    from controller.core.config import load_config
+    from controller.recording.recorder import installed_version
+
+    cfg = load_config()
+    visits.config = cfg
+    subject = visits.subject_by_code("HEMI-007", create=True)
+    first = visits.start_session(subject["id"])
+    earlier = _trial(factory, visits.store, first["id"], summary={"label_phase_rmse_pct": 9.0})
+    visits.close_session(first["id"])
+    sess = visits.start_session(subject["id"])
+    with factory() as db:
+        crud.set_session_zero(db=db, session_id=sess["id"], left_deg=3.5, right_deg=-2.0)
+        for side, agrees in (("left", True), ("right", False)):
+            detail = {"side": side, "agrees": agrees, "motion_deg": 1.2 if agrees else -0.8}
+            crud.audit(db=db, action="direction_check", session_id=sess["id"], detail=detail)
+        db.commit()
+    tripped = {
+        "adaptation": {"updates": 7},
+        "label_phase_rmse_pct": 4.25,
+        "loop": {"ticks": 6010},
+        "device": {"summary": {"watchdog_timeouts_by_side": {"left": 2, "right": 1}}},
+    }
+    done = _trial(factory, visits.store, sess["id"], summary=tripped)
+    quiet = _trial(factory, visits.store, sess["id"], assist=False)
+    stopped = _trial(
+        factory, visits.store, sess["id"], TrialState.ABORTED, fault="E-STOP pressed"
+    )
+    visits.close_session(sess["id"])
+    pdf, html_text, filename = visits.visit_report(sess["id"])
+    assert filename == "HEMI-007_visit02_report.pdf"
+    pages, text, last = _pdf_text(pdf)
+    assert 1 <= pages <= 3  # a short visit is a page or two, not an empty or runaway file
+    row = visits.history(subject["id"])[1]
+    assert row.number == 2 and row.closed_at is not None
+    facts = [
+        "Visit report: HEMI-007, visit 2",
+        f"started {row.started_at} UTC",
+        f"closed {row.closed_at} UTC",
+        # the bring-up, with real minus signs
+        "Zero: left 3.5°, right \u22122.0°",
+        "DOES NOT AGREE",
+        "\u22120.8°",
+        # who acted: the audit log of the visit and its trials
+        "direction check",
+        "session close",
+        # every trial: kind, state, faults (each motor named), updates, label-based error
+        f"{done} assisted LG 1 m/s 60.1 completed motor watchdog trips: left motor 2, right motor 1 7 4.2",
+        f"{quiet} transparent LG",
+        "E-STOP pressed",
+        "aborted",
+        f"hipexo {installed_version()}",
+        f"configuration hash {config_hash(cfg)}",
+        "Signature: ____",
+    ]
+    shown = " ".join(html.unescape(re.sub(r"<[^>]+>", " ", html_text)).split())
+    for fact in facts:
+        assert fact in text, fact
+        assert fact in shown, fact
+    assert "Signature" in last  # the line to sign ends the document
+    # This visit's trials only: the earlier visit's trial is in the progress figure, not here.
+    trials = text.split("Who acted", 1)[1].split("Trials", 1)[1].split("Progress", 1)[0]
+    assert f" {stopped} assisted LG" in trials and f" {earlier} assisted" not in trials
+    # the progress figure, in both
+    assert pdf.count(b"/Subtype /Image") >= 1
+    assert '<img alt="Completed assisted trials' in html_text
+    with pytest.raises(crud.NotFound):
+        visits.visit_report(9999)
