@@ -407,9 +407,7 @@ def test_the_visit_report_says_what_the_database_holds(
     }
     done = _trial(factory, visits.store, sess["id"], summary=tripped)
     quiet = _trial(factory, visits.store, sess["id"], assist=False)
-    stopped = _trial(
-        factory, visits.store, sess["id"], TrialState.ABORTED, fault="E-STOP pressed"
-    )
+    stopped = _trial(factory, visits.store, sess["id"], TrialState.ABORTED, fault="E-STOP pressed")
     visits.close_session(sess["id"])
     pdf, html_text, filename = visits.visit_report(sess["id"])
     assert filename == "HEMI-007_visit02_report.pdf"
@@ -429,7 +427,8 @@ def test_the_visit_report_says_what_the_database_holds(
         "direction check",
         "session close",
         # every trial: kind, state, faults (each motor named), updates, label-based error
-        f"{done} assisted LG 1 m/s 60.1 completed motor watchdog trips: left motor 2, right motor 1 7 4.2",
+        f"{done} assisted LG 1 m/s 60.1 completed "
+        "motor watchdog trips: left motor 2, right motor 1 7 4.2",
         f"{quiet} transparent LG",
         "E-STOP pressed",
         "aborted",
