@@ -32,8 +32,8 @@ PAPER = {
     "phase_improvement_pct": 60.0,
     "first_task_phase_rmse_pct": 15.0,
     "later_tasks_phase_rmse_pct": "< 10",
-    "update_latency_s": "1.5 +- 0.3 (max < 3), Jetson Orin Nano, K = 4",
-    "silhouette_hemiplegic": "0.08 +- 0.09",
+    "update_latency_s": "1.5 ± 0.3 s (max < 3 s), Jetson Orin Nano, K = 4",
+    "silhouette_hemiplegic": "0.08 ± 0.09",
     "subjects_worse": PAPER_SUBJECTS_WORSE,
 }
 METHOD_COLOURS = {
@@ -282,8 +282,11 @@ def _ellipse(ax: Any, pts: np.ndarray, colour: Any) -> None:
 def _fig_manifold(results: dict[str, Any], outcomes: list[SubjectOutcome], out: Path) -> None:
     sil = results["silhouette"]["per_subject"]
     order = sorted(sil, key=lambda s: sil[s], reverse=True)
-    picks = [order[0], order[len(order) // 2], order[-1]]
-    fig, axes = plt.subplots(2, len(picks), figsize=(4 * len(picks), 6.5), squeeze=False)
+    # Best, median and worst separated subject, each once (one or two subjects: fewer).
+    picks = list(dict.fromkeys([order[0], order[len(order) // 2], order[-1]]))
+    fig, axes = plt.subplots(
+        2, len(picks), figsize=(4 * len(picks), 7), squeeze=False, layout="constrained"
+    )
     by_id = {str(o.subject): o for o in outcomes}
     cmap = plt.get_cmap("tab10")
     for col, sid in enumerate(picks):
@@ -296,10 +299,11 @@ def _fig_manifold(results: dict[str, Any], outcomes: list[SubjectOutcome], out: 
                 _ellipse(ax, z[:, [i, j]], c)
                 ax.set_xlabel("PC1 (deg)")
                 ax.set_ylabel("PC2 (deg)" if j == 1 else "cycle duration (s)")
-        axes[0, col].set_title(f"subject {sid}: silhouette {sil[sid]:.2f}")
-    axes[0, 0].legend(fontsize=7)
+        axes[0, col].set_title(f"subject {sid}: silhouette {_num(sil[sid], 2)}")
+    # The key below the panels, outside every axes: it never covers a point.
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncols=len(labels), fontsize=8)
     fig.suptitle("Gait manifold of the personalization tasks (ellipses: 90 %)")
-    fig.tight_layout()
     fig.savefig(out / "manifold.png", dpi=120)
     plt.close(fig)
 
@@ -308,7 +312,9 @@ def _fig_replay(results: dict[str, Any], out: Path) -> None:
     dist = results["replay_distribution"]
     if not dist:
         return
-    fig, axes = plt.subplots(1, len(dist), figsize=(5 * len(dist), 3.5), squeeze=False)
+    fig, axes = plt.subplots(
+        1, len(dist), figsize=(4 * len(dist), 3.8), squeeze=False, layout="constrained"
+    )
     for ax, (forget, counts) in zip(axes[0], dist.items(), strict=True):
         tasks = list(counts)
         ax.bar(
@@ -316,10 +322,11 @@ def _fig_replay(results: dict[str, Any], out: Path) -> None:
             [counts[t] for t in tasks],
             color=["#d62728" if t == forget else "#1f77b4" for t in tasks],
         )
-        ax.set_title(f"replays during forgetting on {forget} (red: ongoing)")
+        # Short titles: each panel is 4 inches wide; what they share is the suptitle.
+        ax.set_title(f"forgetting on {forget}", fontsize=10)
         ax.tick_params(axis="x", labelsize=8, rotation=30)
         ax.set_ylabel("replayed bins")
-    fig.tight_layout()
+    fig.suptitle("Replayed bins by task during forgetting (red: the ongoing task)")
     fig.savefig(out / "replay_distribution.png", dpi=120)
     plt.close(fig)
 
@@ -327,13 +334,17 @@ def _fig_replay(results: dict[str, Any], out: Path) -> None:
 def _fig_latency(
     outcomes: list[SubjectOutcome], out: Path, method: str = "manifold_replay"
 ) -> None:
-    fig, ax = plt.subplots(figsize=(7, 3.5))
+    fig, ax = plt.subplots(figsize=(7.5, 3.5), layout="constrained")
     cmap = plt.get_cmap("tab10")
     all_t, all_l = [], []
     for i, o in enumerate(sorted(outcomes, key=lambda o: o.subject)):
+        label: str | None = f"subject {o.subject}"  # one key entry per subject
         for r in o.runs:
             if r.method == method:
-                ax.scatter(r.update_time_s, r.latency_ms, s=3, color=cmap(i % 10), alpha=0.5)
+                ax.scatter(
+                    r.update_time_s, r.latency_ms, s=3, color=cmap(i % 10), alpha=0.5, label=label
+                )
+                label = None
                 all_t += r.update_time_s
                 all_l += r.latency_ms
     if all_t:
@@ -343,11 +354,12 @@ def _fig_latency(
         centres = [(edges[k - 1] + edges[k]) / 2 for k in range(1, len(edges)) if np.any(idx == k)]
         means = [lat[idx == k].mean() for k in range(1, len(edges)) if np.any(idx == k)]
         ax.plot(centres, means, c="k", lw=1.5, label="mean")
-        ax.legend()
+    handles, labels = ax.get_legend_handles_labels()
+    if handles:
+        fig.legend(handles, labels, loc="outside right upper", fontsize=8, markerscale=3)
     ax.set_xlabel("time in forgetting case (s)")
     ax.set_ylabel("update latency (ms)")
-    ax.set_title(f"Update latency ({method}; dots: updates, colours: subjects)")
-    fig.tight_layout()
+    ax.set_title(f"Update latency ({method}; a dot per update)")
     fig.savefig(out / "update_latency.png", dpi=120)
     plt.close(fig)
 
@@ -363,8 +375,44 @@ def figures(results: dict[str, Any], outcomes: list[SubjectOutcome], out: Path) 
 
 
 # --- markdown -------------------------------------------------------------------
+#: The one minus sign of the report's numbers (U+2212), in prose and tables alike.
+MINUS = "\u2212"
+
+
+def _missing(x: Any) -> bool:
+    return x is None or (isinstance(x, float) and not np.isfinite(x))
+
+
+def _num(x: float, nd: int) -> str:
+    """``x`` to ``nd`` decimals, negative with a real minus sign ("−0" never)."""
+    text = f"{x:.{nd}f}"
+    if text.lstrip("-").strip("0.") == "":
+        text = text.lstrip("-")
+    return text.replace("-", MINUS)
+
+
 def _fmt(x: Any, nd: int = 2) -> str:
-    return "–" if x is None or (isinstance(x, float) and not np.isfinite(x)) else f"{x:.{nd}f}"
+    return "–" if _missing(x) else _num(x, nd)
+
+
+def _change(reduction_pct: Any, nd: int = 1) -> str:
+    """A reduction (%) as the signed change it is: 27 -> "−27 %", -1 -> "+1 %"."""
+    if _missing(reduction_pct):
+        return "–"
+    text = _num(-reduction_pct, nd)
+    return f"{text if text.startswith(MINUS) or text.strip('0.') == '' else '+' + text} %"
+
+
+def _p(p: Any) -> str:
+    """A p-value as printed: "p < 0.001" below a thousandth, else three decimals."""
+    if _missing(p):
+        return "p –"
+    return "p < 0.001" if p < 0.001 else f"p = {p:.3f}"
+
+
+def _p_cell(p: Any) -> str:
+    """A p-value in a table whose heading says p: "< 0.001" or "0.012"."""
+    return _p(p).removeprefix("p ").removeprefix("= ")
 
 
 def markdown(results: dict[str, Any], command: str) -> str:
@@ -448,8 +496,9 @@ def _md_improvements(results: dict[str, Any]) -> list[str]:
     if imp:
         lines += [
             "",
-            f"**Manifold replay vs no replay:** torque RMSE −{_fmt(imp['torque_rmse'], 1)} % "
-            f"(paper −40 %), phase RMSE −{_fmt(imp['phase_rmse'], 1)} % (paper −60 %).",
+            f"**Manifold replay vs no replay:** torque RMSE {_change(imp['torque_rmse'])} "
+            f"(paper {MINUS}40 %), phase RMSE {_change(imp['phase_rmse'])} "
+            f"(paper {MINUS}60 %).",
         ]
     ret = results.get("retention") or {}
     rimp = ret.get("improvement_pct")
@@ -457,7 +506,7 @@ def _md_improvements(results: dict[str, Any]) -> list[str]:
         lines += [
             "",
             f"**Retention test, manifold replay vs no replay:** torque RMSE "
-            f"{-rimp['torque_rmse']:+.1f} %, phase RMSE {-rimp['phase_rmse']:+.1f} %.",
+            f"{_change(rimp['torque_rmse'])}, phase RMSE {_change(rimp['phase_rmse'])}.",
         ]
     return lines
 
@@ -483,8 +532,8 @@ def _md_comparisons(results: dict[str, Any]) -> list[str]:
             t, p = c["torque_rmse_reduction_pct"], c["phase_rmse_reduction_pct"]
             lines.append(
                 f"| {base} | {REFERENCE_NOTES.get(base, '')} | {_fmt(c['torque_rmse_nm'], 3)} "
-                f"| {-t:+.1f} % | {-p:+.1f} % | {c.get('subjects_worse', '–')} "
-                f"| {_fmt(c.get('p_paired'), 4)} |"
+                f"| {_change(t)} | {_change(p)} | {c.get('subjects_worse', '–')} "
+                f"| {_p_cell(c.get('p_paired'))} |"
             )
     return lines
 
@@ -502,12 +551,12 @@ def _md_retention_pairs(results: dict[str, Any]) -> list[str]:
     ]
     for pair, ps in rst["pairs"].items():
         lines.append(
-            f"| {pair} | {-ps['improvement_pct']:+.0f} % | {ps['subjects_worse']} "
-            f"| {_fmt(ps['p_bonferroni'], 4)} |"
+            f"| {pair} | {_change(ps['improvement_pct'], 0)} | {ps['subjects_worse']} "
+            f"| {_p_cell(ps['p_bonferroni'])} |"
         )
     lines += ["", "Two-way ANOVA (retention test, torque RMSE):", ""]
     lines += [
-        f"- {eff}: F({v['df']}, {v['df_error']}) = {_fmt(v['F'])}, p = {_fmt(v['p'], 4)}"
+        f"- {eff}: F({v['df']}, {v['df_error']}) = {_fmt(v['F'])}, {_p(v['p'])}"
         for eff, v in rst["anova_torque_rmse"].items()
     ]
     return lines
@@ -555,9 +604,10 @@ def _md_pairs(m: dict[str, Any], names: list[str], st: dict[str, Any] | None) ->
         if st:
             ps = st["pairs"][pair]
             row += (
-                f" | −{_fmt(ps['improvement_pct'], 0)} % (−{PAPER_PAIR_IMPROVEMENT_PCT[j]:.0f} %)"
+                f" | {_change(ps['improvement_pct'], 0)} "
+                f"({MINUS}{PAPER_PAIR_IMPROVEMENT_PCT[j]:.0f} %)"
                 f" | {ps['subjects_worse']} ({PAPER_SUBJECTS_WORSE[j]})"
-                f" | {_fmt(ps['p_bonferroni'], 4)} |"
+                f" | {_p_cell(ps['p_bonferroni'])} |"
             )
         else:
             row += " |"
@@ -572,7 +622,7 @@ def _md_pairs(m: dict[str, Any], names: list[str], st: dict[str, Any] | None) ->
         ]
         for eff, v in st["anova_torque_rmse"].items():
             lines.append(
-                f"| {eff} | {v['df']}, {v['df_error']} | {_fmt(v['F'])} | {_fmt(v['p'], 4)} |"
+                f"| {eff} | {v['df']}, {v['df_error']} | {_fmt(v['F'])} | {_p_cell(v['p'])} |"
             )
     return lines
 
@@ -614,7 +664,7 @@ def _md_latency(m: dict[str, Any], names: list[str]) -> list[str]:
             f"| {_fmt(lat['max'])} |"
         )
     lines.append("")
-    lines.append(f"Paper: {PAPER['update_latency_s']} s.")
+    lines.append(f"Paper: {PAPER['update_latency_s']}.")
     return lines
 
 
@@ -624,9 +674,9 @@ def _md_manifold(sil: dict[str, Any]) -> list[str]:
         "## Gait manifold",
         "",
         "Silhouette of the six personalization tasks per subject: "
-        f"mean {sil['mean']:.2f} ± {sil['sd']:.2f} "
+        f"mean {_fmt(sil['mean'])} ± {_fmt(sil['sd'])} "
         f"(paper {PAPER['silhouette_hemiplegic']}); per subject: "
-        + ", ".join(f"{k}: {v:.2f}" for k, v in sil["per_subject"].items())
+        + ", ".join(f"{k}: {_fmt(v)}" for k, v in sil["per_subject"].items())
         + ".",
     ]
 
