@@ -231,8 +231,10 @@ def export_name(subject_code: str, visit_number: int) -> str:
     return f"{subject_code}_visit{visit_number:02d}.zip"
 
 
-#: A Foxglove layout for the recordings of an export: torque tracking, phase, hip angles,
-#: update latency and the log. Foxglove opens it with "Import layout" (layouts are JSON:
+#: A Foxglove layout for the recordings of an export: torque tracking per leg (commanded,
+#: what the profile asked for at the estimated phase, the reference at the true phase in
+#: simulation), phase, hip angles, update latency and the log (``/log`` is foxglove.Log,
+#: what the Log panel reads). Foxglove opens it with "Import layout" (layouts are JSON:
 #: configById panel settings + a split "layout" tree of panel ids).
 def foxglove_layout() -> dict[str, Any]:
     def plot(title: str, paths: list[str]) -> dict[str, Any]:
@@ -248,8 +250,20 @@ def foxglove_layout() -> dict[str, Any]:
     return {
         "configById": {
             "Plot!torque": plot(
-                "Torque command (N·m)",
-                ["/torque/command.left_nm", "/torque/command.right_nm"],
+                "Left torque (N·m): commanded, requested, reference",
+                [
+                    "/torque/command.left_nm",
+                    "/torque/command.left_requested_nm",
+                    "/sim/truth.left_reference_nm",
+                ],
+            ),
+            "Plot!torque_right": plot(
+                "Right torque (N·m): commanded, requested, reference",
+                [
+                    "/torque/command.right_nm",
+                    "/torque/command.right_requested_nm",
+                    "/sim/truth.right_reference_nm",
+                ],
             ),
             "Plot!phase": plot(
                 "Gait phase (%)",
@@ -271,9 +285,13 @@ def foxglove_layout() -> dict[str, Any]:
             "direction": "row",
             "first": {
                 "direction": "column",
-                "first": "Plot!torque",
+                "first": {
+                    "direction": "column",
+                    "first": "Plot!torque",
+                    "second": "Plot!torque_right",
+                },
                 "second": "Plot!phase",
-                "splitPercentage": 50,
+                "splitPercentage": 67,
             },
             "second": {
                 "direction": "column",

@@ -204,6 +204,8 @@ class ControlLoop:
         self.rf = models[0].rf
         self.inputs = [InputGuard(InputLimits(), self.rate_hz) for _ in SIDES]
         self.torque = [TorqueGuard.from_config(cfg) for _ in SIDES]
+        #: This tick's request to the guards (the profile at the estimated phase), recorded.
+        self._requested = (0.0, 0.0)
         # The motor measures silence on its own clock and delivery can stretch a gap by a
         # tick, so a gap within one tick of the watchdog already restarts the command.
         self.restart_after_s = cfg.control.motor_watchdog_s - self.period_s
@@ -316,6 +318,7 @@ class ControlLoop:
                 self._set_fault(FaultKind.of_bus(f.split(":", 1)[0]), f)
         if not self.spec.assist:
             wanted = np.zeros(2)  # transparent: estimate and adapt, never assist
+        self._requested = (float(wanted[0]), float(wanted[1]))
         self._check_gap()
         cmd = tuple(
             self.torque[s](float(wanted[s]), ok[s] and math.isfinite(self.phase[s]))
@@ -558,7 +561,9 @@ class ControlLoop:
 
     def _log(self, level: str, message: str) -> None:
         self.stats.log.append(f"{level}: {message}")
-        self._emit(topics.Log(level=level, message=message))
+        if self.recorder is not None:
+            t_ns = self.recorder.now_ns()
+            self._emit(topics.Log.entry(level, message, t_ns, name="controller"), t_ns)
 
     def _record(
         self,
@@ -585,6 +590,8 @@ class ControlLoop:
                 cmd[1],
                 left_applied_nm=reading.applied_torque_nm[0],
                 right_applied_nm=reading.applied_torque_nm[1],
+                left_requested_nm=self._requested[0],
+                right_requested_nm=self._requested[1],
             ),
             sent_ns,
         )
@@ -595,7 +602,17 @@ class ControlLoop:
                     sent_ns,
                 )
         if truth is not None:
-            self._emit(topics.SimTruth(truth[0], truth[1]), sent_ns)
+            self._emit(topics.SimTruth(truth[0], truth[1], *self._reference(truth)), sent_ns)
+
+    def _reference(self, truth: tuple[float, float]) -> tuple[float, float]:
+        """The profile at the true phase (simulation): what a perfect estimate would ask
+        for; zero in a transparent trial, which asks for none. The reference at the
+        heel-strike-labelled phase is known only once the cycle has ended, so it is not
+        recorded live: the review computes it from the recorded heel strikes."""
+        if not self.spec.assist:
+            return 0.0, 0.0
+        ref = self.profiles.torque_nm(self.spec.task, self.spec.speed_mps, np.array(truth))
+        return float(ref[0]), float(ref[1])
 
     def _telemetry(self, reading: Reading, cmd: tuple[float, ...]) -> None:
         """Batch samples and offer them to the dashboard at 20 Hz, never waiting."""
@@ -758,7 +775,8 @@ class ControlLoop:
         """Send outside a tick (fade, E-STOP) and record it: the file shows the stop."""
         self._check_gap()
         self.exo.send(cmd)
-        self._emit(topics.TorqueCommand(cmd[0], cmd[1], math.nan, math.nan))
+        # A stop asks for zero: what it sends is the guards' fade towards it.
+        self._emit(topics.TorqueCommand(cmd[0], cmd[1], math.nan, math.nan, 0.0, 0.0))
 
     def _loop_stats(self) -> dict[str, Any]:
         return {

@@ -248,10 +248,15 @@ def _jsonable(value: Any) -> Any:
     raise TypeError(f"{type(value).__name__} is not JSON-serialisable")
 
 
-def _encode(spec: TopicSpec, payload: Any) -> bytes:
-    """The payload as its channel's JSON, checked against the channel's message type."""
+def _encode(spec: TopicSpec, payload: Any, log_time_ns: int) -> bytes:
+    """The payload as its channel's JSON, checked against the channel's message type.
+
+    A ``/log`` line given the short way (``{"level": "info", "message": ...}``) is written
+    as foxglove.Log, stamped with its log time (:func:`topics.upgrade_log`)."""
     if not isinstance(payload, Mapping):
         raise TypeError(f"payload must be a mapping, got {type(payload).__name__}")
+    if spec.message is topics.Log:
+        payload = topics.upgrade_log(payload, log_time_ns)
     plain = _jsonable(payload)
     why = topics.check_payload(spec.message, plain)
     if why is not None:
@@ -543,13 +548,11 @@ class Recorder:
             if self._dropped:
                 self._write_message(
                     "/log",
-                    self.now_ns(),
+                    now := self.now_ns(),
                     next(self._sequence["/log"]),
-                    {
-                        "level": "warning",
-                        "message": f"recorder dropped {self._dropped} messages",
-                        "source": "recorder",
-                    },
+                    topics.Log.entry(
+                        "warning", f"recorder dropped {self._dropped} messages", now, "recorder"
+                    ).payload(),
                 )
             self._finish()
         except OSError as exc:
@@ -637,7 +640,7 @@ class Recorder:
                     continue
                 topic, log_time_ns, sequence, payload = item
                 try:
-                    data = _encode(TOPICS[topic], payload)
+                    data = _encode(TOPICS[topic], payload, log_time_ns)
                 except (TypeError, ValueError, RecursionError):
                     self._invalid += 1
                     continue
@@ -747,7 +750,7 @@ class Recorder:
     ) -> None:
         assert self._writer is not None
         try:
-            data = _encode(TOPICS[topic], payload)
+            data = _encode(TOPICS[topic], payload, log_time_ns)
         except (TypeError, ValueError, RecursionError):
             # A bad payload is the producer's bug; it must not stop the recording.
             self._invalid += 1

@@ -11,8 +11,14 @@ A field's JSON type follows its annotation (``float``: a number, or ``null`` for
 non-finite value - JSON has no NaN; ``int``, ``bool``, ``str``, ``list[...]``, a nested
 message); a field with a default is optional and left out of the payload while it is
 ``None``. Field metadata (:func:`doc`) carries the description, an ``enum`` or a fixed
-list length. Producers may add fields a schema does not declare (diagnostics): the
-schemas allow additional properties.
+list length, an integer's range or named constants. Producers may add fields a schema
+does not declare (diagnostics): the schemas allow additional properties.
+
+A message type may take a well-known schema's name (``SCHEMA_NAME``): ``/log`` is
+``foxglove.Log``, the schema Foxglove's Log panel reads (fields as in Foxglove's schema
+reference, https://docs.foxglove.dev/docs/visualization/message-schemas/log). Recordings
+made before it hold ``hipexo.Log`` (``level`` a name, ``message``, ``source``); readers
+take both (:func:`log_level_name`).
 """
 
 from __future__ import annotations
@@ -27,6 +33,9 @@ from typing import Any, ClassVar, Self
 
 SIDE_ENUM = ("left", "right")
 LOG_LEVELS = ("debug", "info", "warning", "error", "critical")
+#: foxglove.LogLevel: the number of each level name (0 is UNKNOWN; critical is FATAL).
+LOG_LEVEL_NUMBERS: Mapping[str, int] = {name: k + 1 for k, name in enumerate(LOG_LEVELS)}
+_FOXGLOVE_LEVELS = ("UNKNOWN", "DEBUG", "INFO", "WARNING", "ERROR", "FATAL")
 
 
 def doc(
@@ -35,10 +44,21 @@ def doc(
     enum: tuple[str, ...] | None = None,
     length: int | None = None,
     optional: bool = False,
+    minimum: int | None = None,
+    maximum: int | None = None,
+    consts: tuple[tuple[str, int], ...] | None = None,
 ) -> Any:
-    """A message field: its description, allowed values, list length; ``optional``: it
-    defaults to None and is left out of the payload then."""
-    meta = {"description": description, "enum": enum, "length": length}
+    """A message field: its description, allowed values, list length, an integer's range,
+    named constants ((title, value) pairs); ``optional``: it defaults to None and is left
+    out of the payload then."""
+    meta = {
+        "description": description,
+        "enum": enum,
+        "length": length,
+        "minimum": minimum,
+        "maximum": maximum,
+        "consts": consts,
+    }
     if optional:
         return dataclasses.field(default=None, metadata=meta)
     return dataclasses.field(metadata=meta)
@@ -50,6 +70,8 @@ class Message:
     __slots__ = ()
     TOPIC: ClassVar[str] = ""
     DESCRIPTION: ClassVar[str] = ""
+    #: A well-known schema's name (foxglove.Log); default ``hipexo.<class name>``.
+    SCHEMA_NAME: ClassVar[str] = ""
 
     def payload(self) -> dict[str, Any]:
         """The JSON object written (optional fields left out while None). Called by the
@@ -61,6 +83,8 @@ class Message:
                 continue
             if isinstance(value, list) and value and isinstance(value[0], Message):
                 value = [v.payload() for v in value]
+            elif isinstance(value, Message):
+                value = value.payload()
             out[name] = value
         return out
 
@@ -126,6 +150,15 @@ class TorqueCommand(Message):
     right_applied_nm: float | None = doc(
         "Right torque the motor reported applying, N*m (null: no reply).", optional=True
     )
+    left_requested_nm: float | None = doc(
+        "Left torque the assistance profile asked for at the estimated phase, before the "
+        "torque guard (limit, slew, fade-in, faults), N*m; 0 in a transparent trial.",
+        optional=True,
+    )
+    right_requested_nm: float | None = doc(
+        "Right torque the profile asked for at the estimated phase, before the guard, N*m.",
+        optional=True,
+    )
 
 
 @dataclass(slots=True)
@@ -172,12 +205,67 @@ class LoopStats(Message):
 
 
 @dataclass(slots=True)
+class Time(Message):
+    """A time as Foxglove's schemas write it (nested in :class:`Log`, no topic of its own)."""
+
+    sec: int = doc("Seconds since the Unix epoch.", minimum=0)
+    nsec: int = doc("Nanoseconds within the second.", minimum=0, maximum=999_999_999)
+
+
+@dataclass(slots=True)
 class Log(Message):
     TOPIC = "/log"
-    DESCRIPTION = "A log line worth keeping with the trial (faults, state changes)."
-    level: str = doc("Severity.", enum=LOG_LEVELS)
+    SCHEMA_NAME = "foxglove.Log"
+    DESCRIPTION = (
+        "A log line worth keeping with the trial (faults, state changes), in the schema "
+        "Foxglove's Log panel reads."
+    )
+    timestamp: Time = doc("When it was logged.")
+    level: int = doc(
+        "Severity (foxglove.LogLevel).",
+        consts=tuple((title, k) for k, title in enumerate(_FOXGLOVE_LEVELS)),
+    )
     message: str = doc("Human-readable text.")
-    source: str | None = doc("Component that logged it.", optional=True)
+    name: str = doc("Component that logged it.")
+    file: str = doc("Source file (empty: not recorded).")
+    line: int = doc("Line in the source file (0: not recorded).", minimum=0)
+
+    @classmethod
+    def entry(cls, level: str, message: str, t_ns: int, name: str = "hipexo") -> Log:
+        """A log line of level ``level`` (a name of :data:`LOG_LEVELS`) at ``t_ns``
+        (Unix-epoch ns, the recording's log time)."""
+        return cls(
+            Time(t_ns // 1_000_000_000, t_ns % 1_000_000_000),
+            LOG_LEVEL_NUMBERS.get(level, 0),
+            message,
+            name,
+            "",
+            0,
+        )
+
+
+def upgrade_log(payload: Mapping[str, Any], t_ns: int) -> Mapping[str, Any]:
+    """A ``/log`` payload given the short way (``level`` a name, ``message``, optional
+    ``source``) as foxglove.Log at ``t_ns``; any other payload as it is (then checked)."""
+    level = payload.get("level")
+    if not isinstance(level, str) or level not in LOG_LEVEL_NUMBERS or "timestamp" in payload:
+        return payload
+    message = payload.get("message")
+    name = payload.get("source") or "hipexo"
+    if not isinstance(message, str) or not isinstance(name, str):
+        return payload
+    return Log.entry(level, message, t_ns, name).payload()
+
+
+def log_level_name(payload: Mapping[str, Any]) -> str:
+    """The level name of a recorded ``/log`` message: foxglove.Log's number, or the name
+    recordings before it held."""
+    level = payload.get("level")
+    if isinstance(level, str):
+        return level
+    if isinstance(level, int) and 1 <= level <= len(LOG_LEVELS):
+        return LOG_LEVELS[level - 1]
+    return "unknown"
 
 
 @dataclass(slots=True)
@@ -186,6 +274,14 @@ class SimTruth(Message):
     DESCRIPTION = "Simulator ground truth (simulation only)."
     left_phase_pct: float = doc("True left gait phase, percent.")
     right_phase_pct: float = doc("True right gait phase, percent.")
+    left_reference_nm: float | None = doc(
+        "Left reference torque: the assistance profile at the true phase, N*m (what a "
+        "perfect phase estimate would ask for; 0 in a transparent trial).",
+        optional=True,
+    )
+    right_reference_nm: float | None = doc(
+        "Right reference torque: the profile at the true phase, N*m.", optional=True
+    )
 
 
 #: Every recorded message type, in channel order.
@@ -218,10 +314,15 @@ def _type_schema(tp: Any, meta: Mapping[str, Any]) -> dict[str, Any]:
         return out
     if isinstance(tp, type) and issubclass(tp, Message):
         return _object_schema(tp)
+    if meta.get("consts") is not None:
+        return {"oneOf": [{"title": title, "const": value} for title, value in meta["consts"]]}
     names = {float: ["number", "null"], int: "integer", bool: "boolean", str: "string"}
     out = {"type": names[tp]}
     if meta.get("enum") is not None:
         out["enum"] = list(meta["enum"])
+    for bound in ("minimum", "maximum"):
+        if meta.get(bound) is not None:
+            out[bound] = meta[bound]
     return out
 
 
@@ -262,7 +363,7 @@ def json_schema(cls: type[Message]) -> dict[str, Any]:
 
 
 def schema_name(cls: type[Message]) -> str:
-    return f"hipexo.{cls.__name__}"
+    return cls.SCHEMA_NAME or f"hipexo.{cls.__name__}"
 
 
 # --------------------------------------------------------------------------- checking
@@ -270,6 +371,10 @@ def schema_name(cls: type[Message]) -> str:
 
 def _check(value: Any, schema: Mapping[str, Any], where: str) -> str | None:
     """Why ``value`` (JSON types) does not fit ``schema`` (the subset above), or None."""
+    if "oneOf" in schema:
+        allowed = [c["const"] for c in schema["oneOf"]]
+        good = isinstance(value, int) and not isinstance(value, bool) and value in allowed
+        return None if good else f"{where} = {value!r} is not one of {allowed}"
     kind = schema.get("type")
     if kind == "object":
         if not isinstance(value, Mapping):
@@ -309,6 +414,10 @@ def _check(value: Any, schema: Mapping[str, Any], where: str) -> str | None:
         return f"{where} = {value!r} is not {kind}"
     if "enum" in schema and value not in schema["enum"]:
         return f"{where} = {value!r} is not one of {schema['enum']}"
+    if "minimum" in schema and value < schema["minimum"]:
+        return f"{where} = {value!r} is below {schema['minimum']}"
+    if "maximum" in schema and value > schema["maximum"]:
+        return f"{where} = {value!r} is above {schema['maximum']}"
     return None
 
 

@@ -17,6 +17,7 @@ from typing import Any
 import pytest
 from mcap.reader import make_reader
 
+from controller.recording import topics
 from controller.recording.recorder import (
     METADATA_KEYS,
     TOPICS,
@@ -106,6 +107,8 @@ def _write_trial(
                 log_time = t0 + tick * 10_000_000 + n  # + n: unique, increasing
                 n += 1
                 assert rec.record(topic, payload, log_time_ns=log_time)
+                if topic == "/log":  # given the short way, written as foxglove.Log
+                    payload = dict(topics.upgrade_log(payload, log_time))
                 expected.setdefault(topic, []).append((log_time, payload))
     return rec.close(), expected
 
@@ -241,9 +244,15 @@ def test_bad_payloads_are_counted_not_written(tmp_path: Path) -> None:
     stats = rec.close()
     assert stats.invalid == 3
     assert stats.messages["/hip/angles"] == 0 and stats.messages["/log"] == 1
-    assert [p for _, p in read_recording(tmp_path / "t.mcap")["/log"]] == [
-        {"level": "info", "message": "kept"}
-    ]
+    ((t_ns, kept),) = read_recording(tmp_path / "t.mcap")["/log"]
+    assert kept == {
+        "timestamp": {"sec": t_ns // 10**9, "nsec": t_ns % 10**9},
+        "level": 2,  # foxglove.LogLevel INFO
+        "message": "kept",
+        "name": "hipexo",
+        "file": "",
+        "line": 0,
+    }
 
 
 def test_full_queue_drops_instead_of_blocking(tmp_path: Path) -> None:
