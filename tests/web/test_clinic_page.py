@@ -477,7 +477,7 @@ def test_a_visit_as_a_clinician_sees_it(server: Server, tmp_path: Path) -> None:
                 out = tmp_path / Path(name).name
                 out.write_bytes(zf.read(name))
                 assert "/torque/command" in read_recording(out), name  # a finished MCAP
-        _text(page, r"Visit exported: hipexo-")
+        _text(page, r"Visit exported: \S+_visit\d+\.zip")
         shot(page, "exported")
 
         # --- Review, windowed -------------------------------------------------------------
