@@ -100,3 +100,18 @@ def test_recover_turns_a_truncated_recording_into_a_valid_one(
     assert main(["recover", str(tmp_path / "none.mcap")]) == 2
     (tmp_path / "junk.mcap").write_bytes(b"not an mcap file at all")
     assert main(["recover", str(tmp_path / "junk.mcap")]) == 2
+
+
+def test_report_names_a_data_dir_without_a_database(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.delenv("HIPEXO_DATABASE_URL", raising=False)
+    out = tmp_path / "visit.pdf"
+    argv = ["report", "--session", "1", "--out", str(out), "--data-dir", str(tmp_path)]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert f"no database in {tmp_path}" in err and "Traceback" not in err
+    assert not out.exists() and not (tmp_path / "hipexo.db").exists()  # nothing made
+    with pytest.raises(SystemExit) as exit_:  # argparse: not a session number
+        main(["report", "--session", "0", "--out", str(out)])
+    assert exit_.value.code == 2 and "--session: must be at least 1" in capsys.readouterr().err

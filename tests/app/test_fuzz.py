@@ -136,7 +136,9 @@ def _fuzz(app: FastAPI, mode: schemathesis.GenerationMode, examples: int) -> dic
         def run(case: Any) -> None:
             if _huge_id(case):
                 return
-            response = case.call(headers=AUTH)
+            # A generous read timeout: the export and the visit report draw a figure and
+            # set a PDF, seconds on a loaded 2-core machine (never a failure on timing).
+            response = case.call(headers=AUTH, timeout=120)
             checks: list[Any] = [not_a_server_error]
             if response.status_code != 422:  # see test_422_bodies_match_the_documented_schema
                 checks.append(response_schema_conformance)
@@ -540,6 +542,8 @@ def test_schemathesis_run_with_all_checks_finds_no_failure(
             "--generation-deterministic",
             "--workers",
             "1",
+            "--request-timeout",  # the export and the visit report take seconds when loaded
+            "120",
             "--report",
             "junit",
             "--report-junit-path",
