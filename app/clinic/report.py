@@ -104,7 +104,7 @@ def signed(value: float, digits: int = 1) -> str:
 
 def config_hash(cfg: Config | None) -> str:
     """The first 16 hex digits of the SHA-256 of the configuration (sorted JSON)."""
-    if cfg is None:
+    if cfg is None or not dataclasses.is_dataclass(cfg):
         return "unknown"
     blob = json.dumps(dataclasses.asdict(cfg), sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
@@ -338,7 +338,7 @@ def progress_png(rows: Sequence[tuple[int, TrialRow]], this_visit: int) -> bytes
     """Two panels (phase and torque error against the labels) over the trial numbers."""
     from matplotlib.figure import Figure as MplFigure
 
-    fig = MplFigure(figsize=(7.0, 3.4), dpi=150, layout="constrained")
+    fig = MplFigure(figsize=(7.0, 3.4), dpi=120, layout="constrained")
     axes = fig.subplots(1, 2)
     markers = {"LG": "o", "RA": "^", "RD": "v", "SA": "s", "SD": "D"}
     series = (

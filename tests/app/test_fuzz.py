@@ -519,6 +519,7 @@ def fuzz_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
         app.state.hipexo.supervisor.shutdown()
 
 
+@pytest.mark.timeout(900)  # the run's own limit below; pytest's default 300 s cut it first
 def test_schemathesis_run_with_all_checks_finds_no_failure(
     fuzz_server: str, tmp_path: Path
 ) -> None:

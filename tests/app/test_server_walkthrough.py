@@ -90,7 +90,10 @@ def test_two_visits_with_a_server_restart_between(server: Server, tmp_path: Path
             "trials",
             "visit_number",
             "bringup",
+            "report_pdf",
+            "report_html",
         }
+        assert zf.read(meta["report_pdf"]).startswith(b"%PDF-")
 
     server.stop()
     server.start()
