@@ -321,19 +321,27 @@ class PortDispatch:
 
 
 def _exit_cleanly_on_sigterm() -> None:
-    """SIGTERM ends the process through Python's exit, not the signal's default action.
+    """SIGTERM unlinks the runtime's semaphores before it ends the process.
 
-    uvicorn catches SIGTERM while it serves and, once it has shut down, raises it again
-    under the handler that was there before. Under the default handler that kills the
-    process, so no ``atexit`` hook runs: multiprocessing never unlinks the semaphores of
-    the runtime's queues and its resource tracker warns of them ("leaked semaphore
-    objects") at every stop. A handler that raises SystemExit lets the exit run."""
+    uvicorn catches SIGTERM while it serves and, once it has shut down (the runtime's
+    processes stopped), raises it again under the handler that was there before. Under
+    the default handler that kills the process before any ``atexit`` hook, so
+    multiprocessing never unlinked the semaphores of the runtime's queues and its
+    resource tracker warned of them ("leaked semaphore objects") at every stop. The
+    handler runs the finalizers multiprocessing would run at exit (priority >= 0: the
+    semaphores, the queues' pipes), then lets the signal end the process as before: a
+    full interpreter exit joined every thread and child again and took over 10 s when a
+    stop came while the runtime was still loading."""
     if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, _raise_exit)
+        signal.signal(signal.SIGTERM, _finalize_and_end)
 
 
-def _raise_exit(_signum: int, _frame: object) -> None:
-    raise SystemExit(0)
+def _finalize_and_end(signum: int, _frame: object) -> None:
+    from multiprocessing import util
+
+    util._run_finalizers(0)  # type: ignore[attr-defined]  # multiprocessing's own exit step
+    signal.signal(signum, signal.SIG_DFL)
+    signal.raise_signal(signum)
 
 
 def serve(settings: Settings) -> None:

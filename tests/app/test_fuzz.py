@@ -543,8 +543,6 @@ def test_schemathesis_run_with_all_checks_finds_no_failure(
             "--generation-deterministic",
             "--workers",
             "1",
-            "--request-timeout",  # the export and the visit report take seconds when loaded
-            "120",
             "--report",
             "junit",
             "--report-junit-path",

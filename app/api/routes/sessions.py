@@ -101,8 +101,14 @@ def visit_report_pdf(session_id: int, state: StateDep, db: SessionDep) -> Respon
 
 @router.get(
     "/sessions/{session_id}/report.html",
-    response_class=HTMLResponse,
-    responses=responses(*AUTH_ERRORS, 404),
+    response_class=Response,
+    responses={
+        200: {
+            "content": {"text/html": {"schema": {"type": "string"}}},
+            "description": "the visit report as HTML, the same text as the PDF",
+        },
+        **responses(*AUTH_ERRORS, 404),
+    },
 )
 def visit_report_html(session_id: int, state: StateDep, db: SessionDep) -> HTMLResponse:
     made = _report(state, db, session_id, "html")
