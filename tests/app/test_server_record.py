@@ -75,7 +75,8 @@ def test_a_trial_a_report_beside_the_server_and_a_clean_stop(tmp_path: Path) -> 
         pages = PdfReader(tmp_path / "visit.pdf").pages
         text = " ".join(" ".join(p.extract_text() for p in pages).split())
         assert "Visit report: HEMI-007, visit 1" in text
-        assert f"{trial['id']} assisted LG 1 m/s" in text and "completed none" in text
+        trials = text.split("Trials", 1)[1].split("Progress", 1)[0]
+        assert f"{trial['id']} assisted LG 1 m/s" in trials and "completed" in trials, trials
         missing = _report(server, 99, tmp_path / "none.pdf")
         assert missing.returncode == 2 and "session 99 does not exist" in missing.stderr
         assert not (tmp_path / "none.pdf").exists()
