@@ -38,10 +38,24 @@ def _sqlite_settings(busy_timeout_ms: int) -> Callable[[Any, Any], None]:
     return configure
 
 
-def make_engine(url: str, busy_timeout_ms: int = SQLITE_BUSY_TIMEOUT_MS) -> Engine:
+def make_engine(
+    url: str, busy_timeout_ms: int = SQLITE_BUSY_TIMEOUT_MS, *, read_only: bool = False
+) -> Engine:
     """An engine for ``url``; SQLite gets WAL, foreign keys and a busy timeout of
-    ``busy_timeout_ms`` (PostgreSQL waits for locks as its server is configured)."""
+    ``busy_timeout_ms`` (PostgreSQL waits for locks as its server is configured).
+
+    ``read_only``: the database refuses every write through this engine (a SQLite file
+    opened ``mode=ro``, a PostgreSQL session with ``default_transaction_read_only``), for
+    commands that read beside a running server (``hipexo report``)."""
     parsed = make_url(url)
+    if read_only and parsed.get_backend_name() == "sqlite":
+        ro = parsed.set(database=f"file:{parsed.database}", query={"mode": "ro", "uri": "true"})
+        engine = create_engine(ro, connect_args={"check_same_thread": False})
+        event.listen(engine, "connect", _sqlite_settings(busy_timeout_ms))
+        return engine
+    if read_only:
+        options = "-c default_transaction_read_only=on"
+        return create_engine(url, pool_pre_ping=True, connect_args={"options": options})
     if parsed.get_backend_name() == "sqlite":
         # The server hands sessions to worker threads (FastAPI runs sync routes in a pool).
         engine = create_engine(url, connect_args={"check_same_thread": False})

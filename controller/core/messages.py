@@ -259,6 +259,10 @@ class TrialPlan:
         """The adaptation method this trial runs (the adaptation process's name for it)."""
         return self.replay_method if self.spec.replay else "no_replay"
 
+    #: The bus outlives the trial (set by the runtime from its device): the controller
+    #: process keeps it open between trials (controller.hardware.continuity.BusKeeper).
+    keep_bus: bool = True
+
     @property
     def heel_strikes(self) -> HeelStrikeSource:
         return self.spec.source

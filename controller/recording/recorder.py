@@ -190,6 +190,14 @@ TOPICS: Final[Mapping[str, TopicSpec]] = MappingProxyType(
 # --------------------------------------------------------------------------- metadata
 
 
+def installed_version() -> str:
+    """The installed hipexo version, or ``"unknown"`` (a source tree not installed)."""
+    try:
+        return importlib_metadata.version("hipexo")
+    except importlib_metadata.PackageNotFoundError:
+        return "unknown"
+
+
 def trial_metadata(
     *,
     subject_code: str,
@@ -205,10 +213,7 @@ def trial_metadata(
     ``software_version`` defaults to the installed hipexo version.
     """
     if software_version is None:
-        try:
-            software_version = importlib_metadata.version("hipexo")
-        except importlib_metadata.PackageNotFoundError:
-            software_version = "unknown"
+        software_version = installed_version()
     config_json = config if isinstance(config, str) else json.dumps(config, sort_keys=True)
     return {
         "subject_code": subject_code,
@@ -249,10 +254,15 @@ def _jsonable(value: Any) -> Any:
     raise TypeError(f"{type(value).__name__} is not JSON-serialisable")
 
 
-def _encode(spec: TopicSpec, payload: Any) -> bytes:
-    """The payload as its channel's JSON, checked against the channel's message type."""
+def _encode(spec: TopicSpec, payload: Any, log_time_ns: int) -> bytes:
+    """The payload as its channel's JSON, checked against the channel's message type.
+
+    A ``/log`` line given the short way (``{"level": "info", "message": ...}``) is written
+    as foxglove.Log, stamped with its log time (:func:`topics.upgrade_log`)."""
     if not isinstance(payload, Mapping):
         raise TypeError(f"payload must be a mapping, got {type(payload).__name__}")
+    if spec.message is topics.Log:
+        payload = topics.upgrade_log(payload, log_time_ns)
     plain = _jsonable(payload)
     why = topics.check_payload(spec.message, plain)
     if why is not None:
@@ -546,13 +556,11 @@ class Recorder:
             if self._dropped:
                 self._write_message(
                     "/log",
-                    self.now_ns(),
+                    now := self.now_ns(),
                     next(self._sequence["/log"]),
-                    {
-                        "level": "warning",
-                        "message": f"recorder dropped {self._dropped} messages",
-                        "source": "recorder",
-                    },
+                    topics.Log.entry(
+                        "warning", f"recorder dropped {self._dropped} messages", now, "recorder"
+                    ).payload(),
                 )
             self._finish()
         except OSError as exc:
@@ -640,7 +648,7 @@ class Recorder:
                     continue
                 topic, log_time_ns, sequence, payload = item
                 try:
-                    data = _encode(TOPICS[topic], payload)
+                    data = _encode(TOPICS[topic], payload, log_time_ns)
                 except (TypeError, ValueError, RecursionError):
                     self._invalid += 1
                     continue
@@ -750,7 +758,7 @@ class Recorder:
     ) -> None:
         assert self._writer is not None
         try:
-            data = _encode(TOPICS[topic], payload)
+            data = _encode(TOPICS[topic], payload, log_time_ns)
         except (TypeError, ValueError, RecursionError):
             # A bad payload is the producer's bug; it must not stop the recording.
             self._invalid += 1

@@ -165,7 +165,8 @@ class SimLink:
         bus = CanConfig(
             "socketcand", spec.channel, options={"host": spec.host, "port": int(msg["port"])}
         )
-        return Connection(bus, has_truth=True)
+        # The device process ends with the trial: its bus is not kept between trials.
+        return Connection(bus, has_truth=True, outlives_trial=False)
 
     def patient(self, kind: str, speed_mps: float = 0.0) -> bool:
         """Make the simulated patient of the running trial stop, walk on, trip, or walk at
