@@ -120,3 +120,32 @@ def test_the_guard_fades_to_the_assist_scale_and_never_beyond_the_limit() -> Non
     steps = np.diff([0.0, *up])
     assert steps.max() <= 8.0 / 50 + 1e-9  # faded in over 0.5 s, no step
     assert up[-1] == pytest.approx(8.0)
+
+
+def test_the_speed_a_clinician_sets_mid_trial_scales_the_torque_and_is_recorded() -> None:
+    """A belt speed changed during a trial: the profile follows it from the next tick (a
+    stale speed would assist a faster walk with a slower walk's torque), and the change
+    is in the summary with its time."""
+    import dataclasses
+    from types import SimpleNamespace
+
+    from controller.estimator.tcn import TCN
+    from tests.controller.control.test_loop import MODELS, ScriptedExo, _loop
+
+    models = [TCN.load(MODELS / f"{s}.pt") for s in ("left", "right")]
+    rec = gait.simulate(gait.make_subject("hemiplegic", 3), [gait.Segment("LG", 0.6, 24)], 4)
+    cfg = dataclasses.replace(CFG, assist=AssistConfig(enabled=False))
+    speed = SimpleNamespace(value=0.6)
+    loop = _loop(rec, models, ScriptedExo(rec), cfg=cfg, speed=speed)
+    asked = []
+    for k in range(len(rec)):
+        if k == 1200:
+            speed.value = 1.2
+        loop.step(k / RATE)
+        asked.append(loop._requested)
+    a = np.asarray(asked)
+    before = np.sqrt(np.mean(a[300:1200] ** 2))
+    after = np.sqrt(np.mean(a[1500:] ** 2))
+    assert after / before == pytest.approx(2.0, rel=0.2)
+    changes = loop.summary()["assist"]["speed_changes"]
+    assert changes == [{"t_s": 12.0, "speed_mps": 1.2}]
