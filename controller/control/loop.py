@@ -787,6 +787,7 @@ class ControlLoop:
         # by the time the first tick reads it: one "encoder: stale" per side at every
         # start on the sim and CAN paths).
         self.exo.send((0.0, 0.0))
+        self._emit(topics.TrialSpeed(self.speed_mps, "start"))
         t0 = self.clock() + self.period_s
         k = 0
         interrupted = False

@@ -82,13 +82,18 @@ def _loop(
     clock = FakeClock()
     keys = (
         "assist",
+        "assist_gating",
         "zero_offsets_deg",
         "heel_strikes",
         "label_offset_fraction",
         "label_contra_fusion",
     )
     spec_kw = {k: kw.pop(k) for k in keys if k in kw}
-    trial = {k: spec_kw.pop(k) for k in ("adapt", "assist", "heel_strikes") if k in spec_kw}
+    trial = {
+        k: spec_kw.pop(k)
+        for k in ("adapt", "assist", "heel_strikes", "assist_gating")
+        if k in spec_kw
+    }
     trial["heel_strikes"] = HeelStrikeSource.parse(str(trial.get("heel_strikes", "force-plate")))
     spec = LoopSpec(
         TrialSpec(Task.LG, 0.6, **trial),  # type: ignore[arg-type]
@@ -241,7 +246,8 @@ def test_estop_during_the_stop_fade_zeroes_at_once(models: list[TCN]) -> None:
     exo = ScriptedExo(rec)
     stop = _SetAfter(300)  # stop after 3 s of walking
     # The loop checks the E-STOP once per tick (300) and then once per fade step.
-    loop = _loop(rec, models, exo, estop=_SetAfter(303), cfg=cfg)
+    # Assisting from the start: the gate's start-up hold is test_assist.py's business.
+    loop = _loop(rec, models, exo, estop=_SetAfter(303), cfg=cfg, assist_gating=False)
     loop.run(stop)
     assert exo.sent[0] == (0.0, 0.0)  # the zero command a period before the first tick
     sent = np.abs(np.array(exo.sent[1:]))  # one per tick

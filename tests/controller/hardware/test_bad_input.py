@@ -83,7 +83,15 @@ class Rig:
             self.cfg.resolve(self.cfg.paths.torque_profiles_dir), self.cfg.control.torque_limit_nm
         )
         spec = LoopSpec(
-            TrialSpec(Task.LG, 0.8, adapt=False, heel_strikes=HeelStrikeSource.FORCE_PLATE),
+            # Assisting from the start (the gate's start-up hold is tested on its own):
+            # bad input must meet torque to fade.
+            TrialSpec(
+                Task.LG,
+                0.8,
+                adapt=False,
+                heel_strikes=HeelStrikeSource.FORCE_PLATE,
+                assist_gating=False,
+            ),
             len(walk) / RATE_HZ,
         )
         self.loop = ControlLoop(

@@ -60,7 +60,11 @@ def _start(runtime: Runtime, tmp_path: Path) -> TrialPlan:
     trial_id = next(_ids)
     plan = TrialPlan(
         trial_id=trial_id,
-        spec=TrialSpec(Task.LG, 1.0, heel_strikes=HeelStrikeSource.FORCE_PLATE),
+        # Assisting from the first strides: the gate's start-up hold (two confident strides,
+        # tests/controller/control/test_assist.py) would leave no torque to stall.
+        spec=TrialSpec(
+            Task.LG, 1.0, heel_strikes=HeelStrikeSource.FORCE_PLATE, assist_gating=False
+        ),
         duration_s=60.0,
         out=str(tmp_path / f"trial-{trial_id}.mcap"),
         subject_seed=3,

@@ -212,7 +212,9 @@ exo = SpinningExo()
 profiles = TorqueProfiles.load(
     cfg.resolve(cfg.paths.torque_profiles_dir), cfg.control.torque_limit_nm
 )
-trial = TrialSpec(Task.LG, 1.0, adapt=False, heel_strikes=HeelStrikeSource.FORCE_PLATE)
+trial = TrialSpec(
+    Task.LG, 1.0, adapt=False, heel_strikes=HeelStrikeSource.FORCE_PLATE, assist_gating=False
+)
 spec = LoopSpec(trial, 5.0, task_label="LG 1.0")
 loop = ControlLoop(cfg, spec, exo, load_estimators(cfg), profiles)
 summary = run_guarded(

@@ -97,9 +97,12 @@ _ids = iter(range(1, 10_000))
 
 def _plan(tmp_path: Path, **kw: Any) -> TrialPlan:
     trial_id = next(_ids)
-    trial_keys = ("adapt", "assist", "heel_strikes", "note")
+    trial_keys = ("adapt", "assist", "heel_strikes", "note", "assist_gating")
     trial = {k: kw.pop(k) for k in trial_keys if k in kw}
     trial.setdefault("heel_strikes", HeelStrikeSource.FORCE_PLATE)
+    # Assisting from the first strides (the gate's start-up hold, two confident strides, is
+    # tests/controller/control/test_assist.py's): an E-STOP here must meet torque.
+    trial.setdefault("assist_gating", False)
     base: dict[str, Any] = {
         "trial_id": trial_id,
         "spec": TrialSpec(Task.LG, 1.0, **trial),
