@@ -95,7 +95,6 @@ from typing import Any, NamedTuple, TypedDict
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.signal import filtfilt
 
 IntArray = NDArray[np.int64]
 
@@ -458,13 +457,54 @@ def timing_error(
 HEEL_STRIKE_OFFSET_FILE = "heel_strike_offset.json"
 
 
+def _biquad(
+    coeffs: tuple[float, float, float, float, float], x: list[float], z1: float, z2: float
+) -> list[float]:
+    """``x`` through the biquad (b0, b1, b2, a1, a2), transposed direct form II from the
+    state (z1, z2), as ``scipy.signal.lfilter`` computes it."""
+    b0, b1, b2, a1, a2 = coeffs
+    out = []
+    for xi in x:
+        yi = b0 * xi + z1
+        z1 = b1 * xi - a1 * yi + z2
+        z2 = b2 * xi - a2 * yi
+        out.append(yi)
+    return out
+
+
+def filtfilt2(
+    coeffs: tuple[float, float, float, float, float], x: NDArray[np.float64], padlen: int
+) -> NDArray[np.float64]:
+    """``scipy.signal.filtfilt(b, a, x, padlen=padlen)`` for a biquad, in plain Python and
+    NumPy (the controller process loads no SciPy; the tests compare the two): the signal
+    extended by its odd reflection at both ends, filtered forward from the filter's
+    steady state at the first value (``lfilter_zi``), then backward from the steady
+    state at the last output, the extension cut off again (Gustafsson's start-up is
+    not used: SciPy's default ``method="pad"``)."""
+    b0, b1, b2, a1, a2 = coeffs
+    x = np.asarray(x, dtype=np.float64)
+    n = int(padlen)
+    if n >= len(x):
+        raise ValueError(f"padlen ({n}) must be less than the signal's length ({len(x)})")
+    if n > 0:
+        ext = np.concatenate([2.0 * x[0] - x[n:0:-1], x, 2.0 * x[-1] - x[-2 : -(n + 2) : -1]])
+    else:
+        ext = x
+    # lfilter_zi: the state of a filter at rest with unit input, (I - A^T) zi = b[1:] - a[1:] b0.
+    zi = np.linalg.solve(np.array([[1.0 + a1, -1.0], [a2, 1.0]]), [b1 - a1 * b0, b2 - a2 * b0])
+    fwd = _biquad(coeffs, ext.tolist(), float(zi[0] * ext[0]), float(zi[1] * ext[0]))
+    y0 = fwd[-1]
+    back = _biquad(coeffs, fwd[::-1], float(zi[0] * y0), float(zi[1] * y0))
+    y = np.asarray(back[::-1], dtype=np.float64)
+    return y[n:-n] if n > 0 else y
+
+
 def _zero_phase_lowpass(
     x: NDArray[np.float64], cutoff_hz: float, rate_hz: float
 ) -> NDArray[np.float64]:
     """The detector's 6 Hz Butterworth run forward and backward: no delay at all."""
-    b0, b1, b2, a1, a2 = _butter2_lowpass(cutoff_hz, rate_hz)
     pad = min(len(x) - 1, 3 * 3)
-    return np.asarray(filtfilt([b0, b1, b2], [1.0, a1, a2], x, padlen=pad), dtype=np.float64)
+    return filtfilt2(_butter2_lowpass(cutoff_hz, rate_hz), x, pad)
 
 
 #: Samples after the contralateral search window that the zero-phase smoothing needs

@@ -24,10 +24,12 @@ runs in a thread in tests and as the controller process in production.
 
 from __future__ import annotations
 
+import gc
 import math
 import queue
 import sys
 import time
+from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -64,6 +66,16 @@ from controller.runtime.workers import parent_alive
 
 FloatArray = NDArray[np.float64]
 SIDES = ("left", "right")
+#: How often (ticks) the loop asks whether a collection is due, and how much time must be
+#: left before the next deadline to run one (run(): the heap is frozen, young
+#: collections take well under a millisecond).
+GC_EVERY_TICKS = 5
+GC_SLACK_S = 0.005
+#: A late tick's cause as the loop sees it (_explain_miss); the runtime names a "wake"
+#: or "compute" at a moment the canary was late too "host", and a "wake" at which the
+#: canary was on time "gil_wait" (another thread of the process held the interpreter:
+#: the canary, a bare loop in its own process, woke on time).
+MISS_CAUSES = ("gc", "wake", "bus", "handback", "compute")
 
 
 class EventSource(Protocol):
@@ -172,6 +184,32 @@ def fill_short_gaps(window: FloatArray, max_gap: int) -> FloatArray:
     return out
 
 
+def _stages_ms(res: HeadUpdate, applied_s: float) -> dict[str, float]:
+    """An update's stages (ms; :data:`controller.control.stats.UPDATE_STAGES`) from its
+    stamps, applied at the tick that started at ``applied_s``; without the runtime's relay
+    (a test's direct queues) the hops through it are NaN and ``apply`` runs from the
+    result's leaving the adaptation."""
+    st = res.stages
+    assert st is not None
+    relayed_job, relayed = st.job_relayed_s, st.result_relayed_s
+    computed = st.features_ms + st.ranking_ms + st.solve_ms
+    back_from = relayed if math.isfinite(relayed) else st.sent_s
+    return {
+        "trigger": st.trigger_ms,
+        "to_relay": (relayed_job - res.t_trigger_s) * 1e3,
+        "to_adaptation": (
+            st.received_s - (relayed_job if math.isfinite(relayed_job) else res.t_trigger_s)
+        )
+        * 1e3,
+        "features": st.features_ms,
+        "ranking": st.ranking_ms,
+        "solve": st.solve_ms,
+        "pack": (st.sent_s - st.received_s) * 1e3 - computed,
+        "hand_back": (relayed - st.sent_s) * 1e3,
+        "apply": (applied_s - back_from) * 1e3,
+    }
+
+
 def _replay_bin(b: BinInfo) -> topics.ReplayBin:
     return topics.ReplayBin(key=list(b.key), latent=list(b.latent), rmse_pct=b.rmse_pct)
 
@@ -260,6 +298,17 @@ class ControlLoop:
         self.dropped_jobs = 0
         self.fault: str | None = None
         self.fault_kind: FaultKind | None = None
+        # What a late tick spent its time on (_explain_miss): the bus exchange (read and
+        # send) and the hand-back of head updates of the current tick, and the garbage
+        # collections of the last moments (gc.callbacks, whichever thread ran them).
+        self._bus_s = 0.0
+        self._handback_s = 0.0
+        self._gc_start = math.nan
+        self._gc_spans: deque[tuple[float, float]] = deque(maxlen=16)
+        #: Collections the loop ran itself between ticks (run(): the heap is frozen and
+        #: automatic collection off), and their longest (ms).
+        self.slack_collections = 0
+        self.longest_slack_collection_ms = 0.0
 
     @property
     def strike_count(self) -> list[int]:
@@ -274,8 +323,12 @@ class ControlLoop:
     # --- one tick ---------------------------------------------------------------------
     def step(self, now_s: float) -> tuple[float, float]:
         self._tick_start_s = now_s
+        t_read = self.clock()
         reading = self._zeroed(self.exo.read())
+        t_swap = self.clock()
         self._swap_weights(now_s)
+        t_swapped = self.clock()
+        self._bus_s, self._handback_s = t_swap - t_read, t_swapped - t_swap
         ok = [False, False]
         for s in range(2):
             status = self.inputs[s].check(reading.hip_deg[s], reading.age_s[s])
@@ -325,7 +378,9 @@ class ControlLoop:
         # between the send and the record would otherwise stamp an old command after
         # the gap, where the file would show a step the motor never saw.
         sent_ns = self.recorder.now_ns() if self.recorder is not None else None
+        t_send = self.clock()
         self.exo.send((cmd[0], cmd[1]))
+        self._bus_s += self.clock() - t_send
         self._record(reading, cmd, strikes, sent_ns)
         self.tick += 1
         return cmd[0], cmd[1]
@@ -474,12 +529,14 @@ class ControlLoop:
             feats[: self.rf - 1] = np.nan  # only whole-window samples are labelled
         else:
             feats = None  # a tick was not fed: the adaptation process recomputes them
+        t_trigger = self.clock()
         job = AdaptationJob(
             side=side,
             tick=self.tick,
             # The trigger is when the job leaves the loop: latency is measured from here
             # to the first tick that uses the new weights.
-            t_trigger_s=self.clock(),
+            t_trigger_s=t_trigger,
+            trigger_ms=(t_trigger - (self._tick_start_s or t_trigger)) * 1e3,
             hip_deg=window,
             heel_strikes=tuple(b - first for b in bounds),
             task=self.spec.task_label,
@@ -512,6 +569,8 @@ class ControlLoop:
             self.rejected_updates += 1
         latency = (now_s - res.t_trigger_s) * 1e3
         self.stats.latency.add(latency)
+        if res.stages is not None:
+            self.stats.update_stages(_stages_ms(res, now_s))
         self._tele_updates.append(
             UpdateReport(
                 side=SIDES[side],
@@ -657,6 +716,11 @@ class ControlLoop:
         # took 1.2 s at a trial's first kinematic update) stalls the loop past the motors'
         # watchdog. The summary names any module that was.
         modules_before = frozenset(sys.modules)
+        # Collections out of the ticks: where automatic collection is off (the controller
+        # process freezes the heap and disables it for the trial) the loop collects
+        # between ticks with slack; every collection's span is noted for _explain_miss.
+        collect_at_slack = not gc.isenabled()
+        gc.callbacks.append(self._on_gc)
         # A zero command one period before the first tick: the first reading is then a
         # fresh reply, not the enable's last one (older than the input guard's stale limit
         # by the time the first tick reads it: one "encoder: stale" per side at every
@@ -687,10 +751,13 @@ class ControlLoop:
                     self.on_first_tick(start)
                 end = self.clock()
                 if self.stats.tick(start, end, deadline):
+                    self._explain_miss(start, end, deadline)
                     # Re-anchor rather than firing a burst of catch-up ticks.
                     k = max(k + 1, math.ceil((end - t0) / self.period_s))
                 else:
                     k += 1
+                if collect_at_slack and k % GC_EVERY_TICKS == 0:
+                    self._collect_at_slack(t0 + k * self.period_s)
                 if self.recorder is not None and self.tick % round(self.rate_hz) == 0:
                     self._emit(topics.LoopStats.of(self._loop_stats()))
         except KeyboardInterrupt:
@@ -702,6 +769,7 @@ class ControlLoop:
             # covers a controller that hangs in them (SIGSTOP stops every thread).
             if self.tick_clock is not None:
                 self.tick_clock.value = 0.0
+            gc.callbacks.remove(self._on_gc)
             self._stop_safely()
             if after_stop is not None:
                 after_stop()
@@ -718,6 +786,49 @@ class ControlLoop:
             self.waiter.spin_share(max(self.clock() - t0, 1e-9)), 4
         )
         return summary
+
+    def _on_gc(self, phase: str, info: dict[str, int]) -> None:
+        """gc.callbacks: the span of every collection while the loop runs."""
+        now = time.monotonic()
+        if phase == "start":
+            self._gc_start = now
+        elif math.isfinite(self._gc_start):
+            self._gc_spans.append((self._gc_start, now))
+            self._gc_start = math.nan
+
+    def _collect_at_slack(self, next_deadline_s: float) -> None:
+        """Collect between ticks, when one is due (the counts past the thresholds, as
+        the automatic collector decides) and the next deadline is far enough
+        (:data:`GC_SLACK_S`): young generations are cheap once the heap is frozen."""
+        c0, c1, c2 = gc.get_count()
+        t0, t1, t2 = gc.get_threshold()
+        if c0 < t0 or next_deadline_s - self.clock() < GC_SLACK_S:
+            return
+        gen = 2 if (c1 >= t1 and c2 >= t2) else 1 if c1 >= t1 else 0
+        t = time.perf_counter()
+        gc.collect(gen)
+        ms = (time.perf_counter() - t) * 1e3
+        self.slack_collections += 1
+        self.longest_slack_collection_ms = max(self.longest_slack_collection_ms, ms)
+
+    def _explain_miss(self, start_s: float, end_s: float, deadline_s: float) -> None:
+        """The loop's own account of a late tick (see :data:`MISS_CAUSES`): the largest
+        of the time it woke late, a collection overlapping it, the bus exchange, the
+        hand-back of updates and the rest of the tick (compute, recording)."""
+        gc_s = 0.0
+        for a, b in self._gc_spans:
+            gc_s += max(0.0, min(b, end_s) - max(a, deadline_s))
+        wake_s = max(0.0, start_s - deadline_s)
+        tick_s = end_s - start_s
+        parts = {
+            "gc": gc_s,
+            "wake": max(0.0, wake_s - gc_s),
+            "bus": self._bus_s,
+            "handback": self._handback_s,
+            "compute": max(0.0, tick_s - self._bus_s - self._handback_s - gc_s),
+        }
+        cause = max(parts, key=lambda k: parts[k])
+        self.stats.explain_miss(cause, {k: round(v * 1e3, 3) for k, v in parts.items()})
 
     def _check_storage(self) -> None:
         """A recording that cannot be written (disk full, I/O error, read-only) ends the
@@ -776,6 +887,13 @@ class ControlLoop:
                 "ticks": self.tick,
                 "missed_deadlines": st["missed_deadlines"],
                 "missed_deadline_s": st["missed_deadline_s"],
+                "missed_cause": st["missed_cause"],
+                "miss_causes": st["miss_causes"],
+                "miss_detail": st["miss_detail"],
+                "slack_collections": {
+                    "count": self.slack_collections,
+                    "longest_ms": round(self.longest_slack_collection_ms, 3),
+                },
                 "period_jitter_p99_ms": st["period_jitter_p99_ms"],
                 "period_jitter_max_ms": st["period_jitter_max_ms"],
                 "compute_ms": st["compute_ms"],
@@ -795,6 +913,7 @@ class ControlLoop:
                 "rejected": self.rejected_updates,
                 "dropped_jobs": self.dropped_jobs,
                 "latency_ms": st["latency_ms"],
+                "stages_ms": self.stats.stages_summary(),
             },
             "heel_strikes": {SIDES[s]: self.strike_count[s] for s in range(2)},
             "phase_vs_truth": st["phase_vs_truth"],

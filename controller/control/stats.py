@@ -337,6 +337,23 @@ class PhaseErrorWindows:
         return int(self._early.nbytes) + self._late.nbytes
 
 
+#: An update's stages in order (:meth:`LoopStats.update_stages`): the loop building the
+#: job, the job to the runtime's relay and on to the adaptation process, the features,
+#: the ranking and the solve (or Adam) there, packing the result, the result back through
+#: the relay, and waiting for (and reaching) the tick that applies it.
+UPDATE_STAGES = (
+    "trigger",
+    "to_relay",
+    "to_adaptation",
+    "features",
+    "ranking",
+    "solve",
+    "pack",
+    "hand_back",
+    "apply",
+)
+
+
 class LoopStats:
     """Everything the 100 Hz loop measures about itself, in fixed memory.
 
@@ -365,12 +382,18 @@ class LoopStats:
         self.jitter = StreamingHistogram()
         self.compute = StreamingHistogram()
         self.latency = StreamingHistogram()
+        self.stages = {name: StreamingHistogram() for name in UPDATE_STAGES}
         self.recent_periods = RingBuffer(recent_ticks)
         self.recent_compute = RingBuffer(recent_ticks)
         self.errors = PhaseErrorWindows(rate_hz)
         self.log = BoundedLog(log_head, log_tail)
         self.missed = 0
         self.missed_deadline_s: deque[float] = deque(maxlen=max_misses)
+        #: Each miss's cause (:meth:`explain_miss`), beside ``missed_deadline_s``; the
+        #: count of every cause; the newest misses' parts (ms) for a reader.
+        self.missed_cause: deque[str] = deque(maxlen=max_misses)
+        self.miss_causes: dict[str, int] = {}
+        self.miss_detail: deque[dict[str, Any]] = deque(maxlen=50)
         self._prev_start = math.nan
 
     def tick(self, start_s: float, end_s: float, deadline_s: float) -> bool:
@@ -389,6 +412,26 @@ class LoopStats:
             self.missed += 1
             self.missed_deadline_s.append(deadline_s)
         return missed
+
+    def explain_miss(self, cause: str, parts_ms: Mapping[str, float]) -> None:
+        """The cause of the miss :meth:`tick` just counted, and its parts (ms)."""
+        self.missed_cause.append(cause)
+        self.miss_causes[cause] = self.miss_causes.get(cause, 0) + 1
+        deadline = self.missed_deadline_s[-1] if self.missed_deadline_s else math.nan
+        self.miss_detail.append({"deadline_s": deadline, "cause": cause, **parts_ms})
+
+    def update_stages(self, ms: Mapping[str, float]) -> None:
+        """One update's stages (ms, :data:`UPDATE_STAGES`; NaN: not measured there)."""
+        for name, value in ms.items():
+            self.stages[name].add(value)
+
+    def stages_summary(self) -> dict[str, dict[str, float | None]]:
+        """Each stage's p50 / p99 / max (ms) over the trial's updates."""
+        out = {}
+        for name, h in self.stages.items():
+            s = h.summary(3)
+            out[name] = {"n": s["n"], "p50": s["p50"], "p99": s["p99"], "max": s["max"]}
+        return out
 
     def recent(self) -> dict[str, float | None]:
         """Mean period and compute, and the jitter p99, over the last ``recent_ticks``."""
@@ -410,6 +453,9 @@ class LoopStats:
         return {
             "missed_deadlines": self.missed,
             "missed_deadline_s": list(self.missed_deadline_s),
+            "missed_cause": list(self.missed_cause),
+            "miss_causes": dict(self.miss_causes),
+            "miss_detail": list(self.miss_detail),
             "period_jitter_p99_ms": jitter["p99"],
             "period_jitter_max_ms": jitter["max"],
             "compute_ms": pmax(self.compute),

@@ -2,7 +2,9 @@
 
 Profiles live as data in ``configs/torque_profiles/{LG,RA,RD}.csv`` (columns
 ``phase_pct,torque_nm``, flexion positive, at the reference speed of 1.0 m/s) and are
-evaluated with a periodic cubic spline. The paper took LG and RA splines from Franks
+evaluated with a periodic cubic spline (:class:`PeriodicCubicSpline`, NumPy only: the
+controller process loads no SciPy; equal to ``scipy.interpolate.CubicSpline(...,
+bc_type="periodic")``, which the tests check). The paper took LG and RA splines from Franks
 et al. 2022 (IEEE TNSRE 30:2494) and extrapolated RD by scaling LG with the ratio of
 RD to LG biological moments; it scaled every profile linearly with speed. Franks'
 splines are not published as numbers, so the shipped files are built by
@@ -32,7 +34,6 @@ from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.interpolate import CubicSpline
 
 from controller.core.tasks import TASK_NAMES, Task
 
@@ -77,16 +78,60 @@ def write_profiles(directory: Path) -> None:
                 w.writerow((int(p), f"{t:.4f}"))
 
 
+class PeriodicCubicSpline:
+    """The periodic cubic spline through ``(x, y)`` (``y[-1] == y[0]``): C2 everywhere,
+    the first and second derivatives equal at both ends - the one spline SciPy's
+    ``CubicSpline(x, y, bc_type="periodic")`` also computes (de Boor, "A Practical
+    Guide to Splines", ch. IV: the cyclic tridiagonal system in the knots' second
+    derivatives). Solved once at load (a dense solve of ``len(x) - 1`` unknowns);
+    evaluation is a search and a cubic per point, for ``x[0] <= v <= x[-1]``."""
+
+    def __init__(self, x: FloatArray, y: FloatArray) -> None:
+        x = np.asarray(x, dtype=np.float64)
+        y = np.asarray(y, dtype=np.float64)
+        if x.ndim != 1 or x.shape != y.shape or x.size < 3 or np.any(np.diff(x) <= 0):
+            raise ValueError(
+                "a periodic spline needs >= 3 strictly increasing knots and as many values"
+            )
+        if y[-1] != y[0]:
+            raise ValueError(f"a periodic spline needs y[-1] == y[0], got {y[-1]} and {y[0]}")
+        n = x.size - 1  # intervals; knots 0..n-1 are the unknowns (knot n is knot 0)
+        h = np.diff(x)
+        slope = np.diff(y) / h
+        a = np.zeros((n, n))
+        rhs = np.empty(n)
+        for i in range(n):
+            prev = (i - 1) % n
+            a[i, prev] += h[prev]
+            a[i, i] += 2.0 * (h[prev] + h[i])
+            a[i, (i + 1) % n] += h[i]
+            rhs[i] = 6.0 * (slope[i] - slope[prev])
+        m = np.linalg.solve(a, rhs)
+        m1 = np.roll(m, -1)
+        self.x = x
+        # Per interval: y + c1 t + c2 t^2 + c3 t^3, t = v - x[i].
+        self._c = np.stack(
+            [y[:-1], slope - h * (2.0 * m + m1) / 6.0, m / 2.0, (m1 - m) / (6.0 * h)]
+        )
+
+    def __call__(self, v: FloatArray) -> FloatArray:
+        v = np.asarray(v, dtype=np.float64)
+        i = np.clip(np.searchsorted(self.x, v, side="right") - 1, 0, self._c.shape[1] - 1)
+        t = v - self.x[i]
+        c = self._c[:, i]
+        return np.asarray(((c[3] * t + c[2]) * t + c[1]) * t + c[0], dtype=np.float64)
+
+
 class TorqueProfiles:
     """Phase -> torque for each task, linear in speed, clamped to the limit."""
 
     def __init__(self, tables: Mapping[str, tuple[FloatArray, FloatArray]], limit_nm: float):
         self.limit_nm = limit_nm
-        self._splines = {}
+        self._splines: dict[str, PeriodicCubicSpline] = {}
         for task, (phase_pct, torque_nm) in tables.items():
             torque = np.asarray(torque_nm, dtype=np.float64).copy()
             torque[-1] = torque[0]  # periodic: 100 % is the next cycle's 0 %
-            self._splines[task] = CubicSpline(phase_pct, torque, bc_type="periodic")
+            self._splines[task] = PeriodicCubicSpline(phase_pct, torque)
 
     @classmethod
     @functools.cache

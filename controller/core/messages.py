@@ -99,6 +99,10 @@ class AdaptationJob:
     #: (n, C) float32 frozen-block features of ``hip_deg``'s samples as the loop's
     #: streaming estimator computed them (NaN before the window fills); None: recompute.
     features: NDArray[np.float32] | None = None
+    #: When the runtime's relay passed the job on (monotonic s; NaN: not relayed).
+    t_relayed_s: float = math.nan
+    #: The loop's time building the job before ``t_trigger_s`` (ms).
+    trigger_ms: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -125,6 +129,27 @@ class HeadUpdate:
     replayed: tuple[str, ...]
     loss: float
     bin_table: tuple[BinInfo, ...] = ()
+    #: The update's way, for its stages (``UpdateStages``; monotonic s or ms).
+    stages: UpdateStages | None = None
+
+
+@dataclass(frozen=True)
+class UpdateStages:
+    """Where an update's time went, stamped on its way (every clock is
+    ``time.monotonic``, one clock for every process on Linux)."""
+
+    #: The loop's time building the job (ms).
+    trigger_ms: float
+    #: The job through the runtime's relay (NaN: not relayed) and into adaptation (s).
+    job_relayed_s: float
+    received_s: float
+    #: Computing: the features and labels, the replay ranking, the solve or Adam (ms).
+    features_ms: float
+    ranking_ms: float
+    solve_ms: float
+    #: The result leaving the adaptation process, and through the runtime's relay (s).
+    sent_s: float
+    result_relayed_s: float = math.nan
 
 
 @dataclass(frozen=True)

@@ -18,6 +18,12 @@ class LoopSummary(TypedDict, total=False):
     ticks: int
     missed_deadlines: int
     missed_deadline_s: list[float]
+    #: Each miss's cause as the loop saw it, beside ``missed_deadline_s``; the trial's
+    #: cause -> count (judged against the canary by the runtime); the newest misses' parts.
+    missed_cause: list[str]
+    miss_causes: dict[str, int]
+    miss_detail: list[dict[str, Any]]
+    slack_collections: dict[str, Any]
     period_jitter_p99_ms: float
     period_jitter_max_ms: float
     compute_ms: dict[str, Any]
@@ -40,6 +46,8 @@ class AdaptationSummary(TypedDict, total=False):
     rejected: int
     dropped_jobs: int
     latency_ms: dict[str, Any]
+    #: Each stage of an update (controller.control.stats.UPDATE_STAGES): n, p50, p99, max (ms).
+    stages_ms: dict[str, Any]
 
 
 class RecordingSummary(TypedDict, total=False):

@@ -15,6 +15,14 @@ after trial. Messages (all in :mod:`controller.core.messages`):
 It blocks on the job queue (woken by data, no polling interval) and looks at the control
 queue between jobs. It runs as a thread in tests and as its own OS process in
 production; it exits on :class:`Shutdown` or when its parent dies.
+
+As a process it runs at ``SCHED_FIFO`` ``[control] rt_priority -``
+:data:`~controller.runtime.realtime.ADAPTATION_BELOW_LOOP` where the kernel grants it
+(else the best nice value): below the loop, which always preempts it, above every normal
+process (a CPU hog at normal priority held a woken update off the core for tens of ms),
+unpinned. Each
+:class:`HeadUpdate` carries its stages (:class:`UpdateStages`): when the job arrived, the
+features, the ranking and the solve (or Adam), when the result left.
 """
 
 from __future__ import annotations
@@ -24,11 +32,13 @@ import queue
 import time
 from dataclasses import replace
 from pathlib import Path
+from typing import Any, cast
 
 import numpy as np
 
 from controller.adaptation.adapter import SideAdapter, make_sample
 from controller.adaptation.manifold import GaitManifold
+from controller.adaptation.replay import Bin, ReplayStrategy
 from controller.core.config import Config
 from controller.core.messages import (
     AdaptationJob,
@@ -41,12 +51,39 @@ from controller.core.messages import (
     Shutdown,
     SnapshotReply,
     SnapshotRequest,
+    UpdateStages,
     parse_bin_key,
 )
 from controller.estimator.frozen import FrozenTCN, load_frozen_models, stream_features
+from controller.runtime import realtime
 from controller.runtime.workers import parent_alive
 
 SIDES = ("left", "right")
+
+
+class _TimedStrategy:
+    """A replay strategy that times its own ranking (``select``), whatever the method;
+    everything else is the strategy's."""
+
+    def __init__(self, inner: ReplayStrategy) -> None:
+        self._inner = inner
+        self.select_s = 0.0
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._inner, name)
+
+    def select(self, ad: SideAdapter, current_key: str | None, task: str) -> list[Bin]:
+        t0 = time.perf_counter()
+        try:
+            return self._inner.select(ad, current_key, task)
+        finally:
+            self.select_s += time.perf_counter() - t0
+
+
+def _timed(adapters: list[SideAdapter]) -> list[SideAdapter]:
+    for ad in adapters:
+        ad.strategy = cast(ReplayStrategy, _TimedStrategy(ad.strategy))
+    return adapters
 
 
 def build_adapters(
@@ -75,10 +112,10 @@ class AdaptationService:
         # The frozen blocks as exported arrays, computed with NumPy: no torch here.
         self.models = load_frozen_models(path, expect=cfg.estimator)
         self.manifold = GaitManifold.load(path / "manifold.json")
-        self.adapters = build_adapters(cfg, self.models, cfg.adaptation.method)
+        self.adapters = _timed(build_adapters(cfg, self.models, cfg.adaptation.method))
 
     def reset(self, msg: ResetAdaptation) -> None:
-        self.adapters = build_adapters(self.cfg, self.models, msg.method, msg.snapshots)
+        self.adapters = _timed(build_adapters(self.cfg, self.models, msg.method, msg.snapshots))
 
     def snapshot(self) -> SnapshotReply:
         left, right = (a.snapshot() for a in self.adapters)
@@ -87,6 +124,7 @@ class AdaptationService:
         )
 
     def update(self, job: AdaptationJob) -> HeadUpdate:
+        received = time.monotonic()
         t0 = time.perf_counter()
         side = job.side
         hip = np.asarray(job.hip_deg, dtype=np.float64)
@@ -105,7 +143,12 @@ class AdaptationService:
             task=job.task,
         )
         ad = self.adapters[side]
+        t_features = time.perf_counter()
+        timer = cast(_TimedStrategy, ad.strategy)
+        ranked_before = timer.select_s
         res = ad.update(sample)
+        t_update = time.perf_counter()
+        ranking_s = timer.select_s - ranked_before
         latent = tuple(float(v) for v in sample.latent)
         return HeadUpdate(
             side=side,
@@ -132,7 +175,30 @@ class AdaptationService:
                 )
                 for k, b in ad.bins.items()
             ),
+            stages=UpdateStages(
+                trigger_ms=job.trigger_ms,
+                job_relayed_s=job.t_relayed_s,
+                received_s=received,
+                features_ms=(t_features - t0) * 1e3,
+                ranking_ms=ranking_s * 1e3,
+                solve_ms=(t_update - t_features - ranking_s) * 1e3,
+                sent_s=time.monotonic(),
+            ),
         )
+
+
+def _schedule(cfg: Config) -> realtime.Scheduling:
+    """Below the loop, above normal work (module doc); never pinned, memory not locked
+    (the process is not on the loop's deadline: a page fault costs an update a little)."""
+    c = cfg.control
+    return realtime.apply_scheduling(
+        policy=c.rt_policy,
+        priority=realtime.adaptation_priority(c) or 1,
+        cpu=None,
+        lock_memory=False,
+        fallback_nice=c.rt_fallback_nice // 2,
+        inherit=True,
+    )
 
 
 def serve_adaptation(
@@ -142,10 +208,15 @@ def serve_adaptation(
     results: SendQueue,
     replies: SendQueue,
     parent_pid: int,
+    *,
+    own_process: bool = False,
 ) -> None:
-    """Serve adaptation until :class:`Shutdown` (or the parent's death)."""
+    """Serve adaptation until :class:`Shutdown` (or the parent's death);
+    ``own_process``: this is the adaptation process (its scheduling is set, module doc)."""
     t0 = time.monotonic()
     service = AdaptationService(cfg)
+    if own_process:
+        _schedule(cfg)
     replies.put(Ready("adaptation", os.getpid(), (time.monotonic() - t0) * 1e3))
     while True:
         if not parent_alive(parent_pid):

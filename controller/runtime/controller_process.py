@@ -107,14 +107,15 @@ def _promote_helpers(scheduling: realtime.Scheduling) -> None:
         realtime.promote_above(scheduling.priority, beat.native_id)
 
 
-def rss_mb(pid: int | None = None) -> float | None:
-    """Resident memory of a process, from /proc (None where unavailable)."""
+def rss_mb(pid: int | None = None, field: str = "VmRSS") -> float | None:
+    """Resident memory of a process (``VmLck``: its locked part), from /proc (None where
+    unavailable)."""
     try:
         status = Path(f"/proc/{pid or os.getpid()}/status").read_text()
     except OSError:
         return None
     for line in status.splitlines():
-        if line.startswith("VmRSS:"):
+        if line.startswith(f"{field}:"):
             return round(int(line.split()[1]) / 1024.0, 1)
     return None
 
@@ -412,7 +413,7 @@ def _complete_summary(
     unknown frames and faults, the plan and the process; a recording that failed after
     the loop ended is the trial's storage fault."""
     summary["start"] = timing
-    summary["memory_mb"] = {"controller": rss_mb()}
+    summary["memory_mb"] = {"controller": rss_mb(), "controller_locked": rss_mb(field="VmLck")}
     summary["recording"] = {
         "path": str(stats.path),
         "messages": stats.total_messages,
@@ -436,6 +437,7 @@ def _complete_summary(
         "pid": os.getpid(),
         "simulator_loaded": sorted(m for m in sys.modules if m.startswith("controller.sim")),
         "torch_loaded": "torch" in sys.modules,
+        "scipy_loaded": "scipy" in sys.modules,
     }
     return summary
 
@@ -485,9 +487,11 @@ def run_guarded(
 
 @contextlib.contextmanager
 def frozen_heap() -> Iterator[None]:
-    """A full garbage collection, then the heap frozen until the trial ends: the objects
-    that exist now (models, buffers, allocated before the first tick) are never scanned
-    again, so a collection inside a tick only walks what the tick allocated.
+    """A full garbage collection, then the heap frozen and automatic collection off
+    until the trial ends: the objects that exist now (models, buffers, allocated before
+    the first tick) are never scanned again, and no collection starts inside a tick (nor
+    in another thread of the process, holding the interpreter the loop waits for): the
+    loop collects between ticks, where it has slack (``ControlLoop.run``).
 
     Entered *before* the motors are enabled: the full collection took ~45 ms with the
     controller's modules and models loaded (more with a trial's objects on a busy host),
@@ -495,9 +499,13 @@ def frozen_heap() -> Iterator[None]:
     past their 50 ms watchdog at every trial's start (a watchdog trip in every summary)."""
     gc.collect()
     gc.freeze()
+    was_enabled = gc.isenabled()
+    gc.disable()
     try:
         yield
     finally:
+        if was_enabled:
+            gc.enable()
         gc.unfreeze()
 
 

@@ -6,7 +6,12 @@
   threads forward, woken by data (no polling interval): jobs to whichever adaptation
   process is current (:meth:`AdaptationRelay.run_jobs`), head updates back and snapshot
   replies to whoever asked (:meth:`AdaptationRelay.run_results`). Every put is
-  ``put_nowait``: a job is dropped while adaptation is behind or restarting.
+  ``put_nowait``: a job is dropped while adaptation is behind or restarting. Each
+  stamps what it passes on (``AdaptationJob.t_relayed_s``,
+  ``UpdateStages.result_relayed_s``: the update's stages), and both run at
+  ``SCHED_FIFO`` ``priority`` where granted (one below the adaptation process): at
+  normal priority a CPU hog or the server's own load held an update here for tens of
+  ms; the queue feeders they start inherit it.
 - :class:`TelemetryRelay` - the controller's telemetry batches of the current trial into
   the runtime's bounded history and its consumer; a gap in the controller's commands
   (seen in a batch's loop health) is raised in the runtime's faults when it happens.
@@ -25,11 +30,13 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
+from dataclasses import replace
 from multiprocessing.context import BaseContext
 from typing import Any, Protocol
 
 from controller.core.faults import FaultKind, RuntimeFault
 from controller.core.messages import AdaptationJob, HeadUpdate, SnapshotReply, TelemetryBatch
+from controller.runtime import realtime
 from controller.runtime.canary import CanaryMonitor, CanaryProcess
 
 log = logging.getLogger(__name__)
@@ -59,8 +66,11 @@ class AdaptationRelay:
         ctx: BaseContext,
         closing: threading.Event,
         on_snapshot: Callable[[SnapshotReply], None],
+        priority: int | None = None,
     ) -> None:
         self._ctx, self._closing, self._on_snapshot = ctx, closing, on_snapshot
+        #: SCHED_FIFO priority of the relay threads (None: they stay at normal priority).
+        self.priority = priority
         self._lock = threading.Lock()
         #: The controller's queues (see :meth:`renew`).
         self.jobs: Any = ctx.Queue(maxsize=8)
@@ -90,8 +100,13 @@ class AdaptationRelay:
             while True:
                 self.snapshot_replies.get_nowait()
 
+    def _raise(self) -> None:
+        if self.priority is not None:
+            realtime.promote_above(self.priority - 1)
+
     def run_jobs(self) -> None:
         """Controller -> adaptation, woken by data (no polling interval)."""
+        self._raise()
         while not self._closing.is_set():
             try:
                 job = self.jobs.get(timeout=0.2)
@@ -105,10 +120,13 @@ class AdaptationRelay:
                 target = self._ad.get("jobs")
             if target is not None:
                 with contextlib.suppress(queue.Full):
-                    target.put_nowait(job)  # dropped if adaptation is behind or restarting
+                    target.put_nowait(
+                        replace(job, t_relayed_s=time.monotonic())
+                    )  # dropped if adaptation is behind or restarting
 
     def run_results(self) -> None:
         """Adaptation -> controller (and snapshot replies to whoever asked)."""
+        self._raise()
         while not self._closing.is_set():
             with self._lock:
                 results, replies = self._ad.get("results"), self._ad.get("replies")
@@ -123,6 +141,9 @@ class AdaptationRelay:
                 time.sleep(0.05)
                 continue
             if isinstance(msg, HeadUpdate):
+                if msg.stages is not None:
+                    stamped = replace(msg.stages, result_relayed_s=time.monotonic())
+                    msg = replace(msg, stages=stamped)
                 with contextlib.suppress(queue.Full):
                     self.results.put_nowait(msg)
             if replies is None:

@@ -85,6 +85,7 @@ from controller.core.messages import (
 from controller.core.spec import TrialSpec
 from controller.core.summary import TrialSummary
 from controller.core.tasks import Task
+from controller.runtime import realtime
 from controller.runtime.canary import CanaryMonitor, CanaryProcess
 from controller.runtime.devices import (
     Connection,
@@ -279,7 +280,27 @@ def _adaptation_main(
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     from controller.runtime.adaptation_process import serve_adaptation
 
-    serve_adaptation(cfg, control, jobs, results, replies, parent_pid)
+    serve_adaptation(cfg, control, jobs, results, replies, parent_pid, own_process=True)
+
+
+def miss_causes(
+    deadlines_s: list[float], causes: list[str], monitor: CanaryMonitor | None
+) -> dict[str, int]:
+    """Cause -> count of the loop's missed deadlines: the loop's own account of each
+    (``controller.control.loop.MISS_CAUSES``) judged against the canary in the same
+    moments: a late wake-up or a long tick while the canary was late too is the host's
+    (``host``); a late wake-up while the canary was on time is the loop's process
+    (``gil_wait``: another of its threads held the interpreter); with no canary
+    watching, a late wake-up stays ``wake``."""
+    out: dict[str, int] = {}
+    for deadline, cause in zip(deadlines_s, causes, strict=False):
+        if monitor is not None and cause in ("wake", "compute"):
+            if monitor.explained(deadline):
+                cause = "host"
+            elif cause == "wake" and monitor.covered(deadline):
+                cause = "gil_wait"
+        out[cause] = out.get(cause, 0) + 1
+    return out
 
 
 def _fault_timing(device_report: dict[str, Any]) -> dict[str, Any]:
@@ -347,7 +368,9 @@ class Runtime:
         self._stop = SharedFlag(ctx_)
         # The controller's adaptation queues: new with each controller process; the
         # relay threads forward them to whichever adaptation process is current.
-        self._relay = AdaptationRelay(ctx_, self._closing, self._on_snapshot)
+        self._relay = AdaptationRelay(
+            ctx_, self._closing, self._on_snapshot, priority=realtime.relay_priority(cfg.control)
+        )
         self._telemetry = TelemetryRelay(
             self._closing, lambda: self._phases.trial, self.telemetry, self.faults, on_telemetry
         )
@@ -852,6 +875,9 @@ class Runtime:
         loop["missed_explained"] = judged.get("missed_explained")
         loop["missed_unexplained"] = judged.get("missed_unexplained")
         loop["missed_unjudged"] = judged.get("missed_unjudged")
+        loop["miss_causes"] = miss_causes(
+            loop.get("missed_deadline_s") or [], loop.get("missed_cause") or [], monitor
+        )
 
     def _device_report(self, trial: _Trial, summary: TrialSummary) -> dict[str, Any]:
         """The device's report of the trial, with its motor watchdog trips counted: as

@@ -18,6 +18,12 @@ signals after. This module is that life cycle, written once:
 
 Scheduling (SCHED_FIFO priorities, pinning) stays with each process's own code and
 ``controller/runtime/realtime.py``; nothing here changes a process's scheduling or timing.
+Every child starts with :data:`CHILD_ENV` in its environment (BLAS and OpenMP at one
+thread): read once when NumPy loads OpenBLAS, before any code of the child runs, so it
+must be in the environment the child is started with. OpenBLAS starts its thread pool,
+a stack and a buffer per thread, as it loads; with the child's memory locked
+(``mlockall``) all of it is resident, for 2x80 matrix products that one thread does
+faster.
 """
 
 from __future__ import annotations
@@ -31,6 +37,11 @@ import time
 from collections.abc import Callable
 from multiprocessing.context import BaseContext
 from typing import Any
+
+#: The environment every worker starts with (module doc); a value the parent already
+#: set is kept.
+CHILD_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+_env_lock = threading.Lock()
 
 #: Between SIGTERM and SIGKILL.
 KILL_GRACE_S = 0.5
@@ -93,7 +104,14 @@ class WorkerProcess:
         )
 
     def start(self) -> WorkerProcess:
-        self.process.start()
+        with _env_lock:
+            added = {k: v for k, v in CHILD_ENV.items() if k not in os.environ}
+            os.environ.update(added)
+            try:
+                self.process.start()
+            finally:
+                for k in added:
+                    os.environ.pop(k, None)
         return self
 
     @property
