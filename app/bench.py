@@ -9,15 +9,22 @@ Every figure is a percentile over many repetitions after a warm-up, with the spr
 - ``update_latency_ms``: one adaptation update with a realistic buffer (>= 100 bins),
   cached features (ours) for K in {0, 1, 4, 16, 64}, and the same update recomputing
   every replayed bin's features through the frozen blocks ("naive", as the paper's
-  pipeline did) at K = 4 - same run, same machine.
+  pipeline did) at K = 4 - same run, same machine; ``update_latency_ms.<method>`` for
+  every method of the replay registry (``K4`` and ``by_bins``, the same buffers);
+  ``update_latency_ms.stages``: where the loop runs' updates spent their time, stage by
+  stage (``controller.control.stats.UPDATE_STAGES``), idle, beside the hogs and through
+  ``hipexo serve``.
 - ``host``: a bare 100 Hz canary in this process, plain sleep and sleep-then-spin, with
   the spin's share of a core.
 - ``loop``: a real-time trial against the simulated exoskeleton with adaptation at K = 4,
   with a canary process beside it: ``loop.canary.lateness_ms`` in the same seconds and
-  ``loop.missed_unexplained`` when the trial reports its missed deadlines' times.
+  ``loop.missed_unexplained`` when the trial reports its missed deadlines' times;
+  ``loop.miss_causes``: cause -> count of every missed deadline (summing to them).
 - ``evaluation.realtime_factor``: simulated seconds per wall second, paper protocol.
 - ``memory_mb``: resident memory of the controller and adaptation processes; of a fresh
-  process running both estimators for 1000 ticks without torch and with it; bytes per bin.
+  process running both estimators for 1000 ticks without torch and with it; of a fresh
+  process loaded as the controller process is, with its memory locked (``mlockall``)
+  and without, and whether SciPy is in it; bytes per bin.
 
 ``bench.md`` shows the table and the histograms (PNG, beside it).
 """
@@ -41,6 +48,7 @@ import torch
 
 from app.executors import LocalExecutor
 from controller.adaptation.adapter import Bin, SideAdapter, make_sample
+from controller.adaptation.replay import METHODS
 from controller.control.stats import StreamingHistogram
 from controller.core.config import REPO_ROOT, Config
 from controller.estimator import onnx_backend
@@ -153,6 +161,54 @@ _RSS_PROBE = textwrap.dedent(
     print(json.dumps({"rss_mb": int(rss) / 1024.0, "torch": "torch" in sys.modules}))
     """
 )
+
+
+_CONTROLLER_PROBE = textwrap.dedent(
+    """
+    import json, sys
+    lock = sys.argv[1] == "lock"
+    import controller.runtime.runtime  # what a spawned controller process imports first
+    from controller.control.safety import torque_limit_nm
+    from controller.control.torque import TorqueProfiles
+    from controller.core.config import load_config
+    from controller.runtime import controller_process as cp, realtime
+    cfg = load_config()
+    models = cp.load_estimators(cfg)
+    TorqueProfiles.load(cfg.resolve(cfg.paths.torque_profiles_dir), torque_limit_nm(cfg))
+    got = realtime.apply_scheduling("other", 0, None, lock_memory=lock)
+    print(json.dumps({"rss_mb": cp.rss_mb(), "locked_mb": cp.rss_mb(field="VmLck"),
+                      "scipy": "scipy" in sys.modules, "reason": got.reason}))
+    """
+)
+
+
+def bench_controller_memory() -> dict[str, Any]:
+    """VmRSS of a fresh process loaded as the controller process is (its imports, both
+    estimators, the torque profiles), with ``mlockall`` and without; in the environment
+    a worker starts with (controller.runtime.workers.CHILD_ENV)."""
+    from controller.runtime.workers import CHILD_ENV
+
+    env = dict(os.environ, PYTHONPATH=str(REPO_ROOT), **CHILD_ENV)
+    out: dict[str, Any] = {}
+    for way in ("lock", "nolock"):
+        res = subprocess.run(
+            [sys.executable, "-c", _CONTROLLER_PROBE, way],
+            capture_output=True,
+            text=True,
+            env=env,
+            timeout=300,
+        )
+        name = "controller_probe_locked" if way == "lock" else "controller_probe_unlocked"
+        if res.returncode != 0:
+            out[name] = None
+            out[f"{name}_error"] = res.stderr.strip().splitlines()[-1:]
+            continue
+        probe = json.loads(res.stdout.strip().splitlines()[-1])
+        out[name] = probe["rss_mb"]
+        out[f"{name}_scipy_loaded"] = probe["scipy"]
+        if probe.get("reason"):
+            out[f"{name}_reason"] = probe["reason"]
+    return out
 
 
 def bench_estimator_memory(models_dir: Path) -> dict[str, Any]:
@@ -317,6 +373,48 @@ def _buffer_of(samples: list[Any], n: int, rng: np.random.Generator) -> list[Any
     return out
 
 
+def _filled(acfg: Any, w: Any, b: Any, method: str, buf: list[Any]) -> SideAdapter:
+    """An adapter of ``method`` with ``buf`` stored the way the method stores (bins,
+    a reservoir, statistics), as after that many updates."""
+    ad = SideAdapter(acfg, w, b, method)
+    ad.n_adapt = max(4, acfg.binning_after_updates)
+    for s in buf:
+        ad.strategy.store(ad, s)
+    return ad
+
+
+def bench_methods_by_bins(
+    cfg: Config,
+    baseline: Baseline,
+    reps: int = 20,
+    sizes: tuple[int, ...] = BY_BINS,
+    methods: tuple[str, ...] = METHODS,
+) -> dict[str, Any]:
+    """Every method of the replay registry (K = 4, cached features): its compute per
+    update against the buffer's size, ``by_bins``, and ``K4`` at the largest size; the
+    same buffers for every method."""
+    model = baseline.models[0]
+    acfg = replace(_open_band(cfg), replay_k=4)
+    samples = [s for _, s in _samples(baseline, 160)]
+    w, b = head_numpy(model)
+    out: dict[str, Any] = {}
+    for method in methods:
+        by: dict[str, Any] = {}
+        for n in sizes:
+            buf = _buffer_of(samples, n, np.random.default_rng(n))
+            ad = _filled(acfg, w, b, method, buf)
+            for s in samples[:3]:  # warm-up
+                ad.update(replace(s, latent=s.latent + [0.0, 0.0, -1e3]))
+            by[str(n)] = spread(
+                [
+                    ad.update(replace(s, latent=s.latent + [0.0, 0.0, -1e3 - 20.0 * j])).latency_ms
+                    for j, s in enumerate(samples[:reps])
+                ]
+            )
+        out[method] = {"K4": by[str(sizes[-1])], "by_bins": by}
+    return out
+
+
 def bench_updates_by_bins(
     cfg: Config, baseline: Baseline, reps: int = 40, sizes: tuple[int, ...] = BY_BINS
 ) -> dict[str, Any]:
@@ -416,6 +514,10 @@ def bench_loop(
         "runaway_guard": loop.get("runaway_guard"),
         "adaptation_updates": summary["adaptation"]["updates"],
         "adaptation_latency_ms": summary["adaptation"]["latency_ms"],
+        "adaptation_stages_ms": summary["adaptation"].get("stages_ms"),
+        "miss_causes": loop.get("miss_causes"),
+        "miss_detail": loop.get("miss_detail"),
+        "slack_collections": loop.get("slack_collections"),
         "memory_mb": summary.get("memory_mb", {}),
         "start": summary.get("start", {}),
         "canary": {k: v for k, v in canary.items() if k != "lateness_hist"} if canary else None,
@@ -615,6 +717,7 @@ def run_bench(
     result["inference_us"] = bench_inference(baseline.models[0], ticks=inference_ticks, raw=raw)
     result["update_latency_ms"] = bench_updates(cfg, baseline, reps=update_reps, keep=raw)
     result["update_latency_ms"].update(bench_updates_by_bins(cfg, baseline, reps=update_reps))
+    result["update_latency_ms"].update(bench_methods_by_bins(cfg, baseline))
     result["host"] = bench_host(seconds=host_s, raw=raw)
     result["loop"] = bench_loop(cfg, loop_s, out, raw=raw)
     if load:
@@ -631,6 +734,12 @@ def run_bench(
         result["serve_loaded"] = bench_serve_load(serve_s, serve_parallel)
     result["memory_mb"] = result["loop"].pop("memory_mb")
     result["memory_mb"].update(bench_estimator_memory(models_dir))
+    result["memory_mb"].update(bench_controller_memory())
+    result["update_latency_ms"]["stages"] = {
+        name: result[name].get("adaptation_stages_ms")
+        for name in ("loop", "loop_loaded", "serve_loaded")
+        if name in result
+    }
     result["memory_mb"]["bench_process"] = round(
         resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1
     )
@@ -797,9 +906,73 @@ def table(r: dict[str, Any]) -> str:
             f"| fresh process, both estimators, 1000 ticks: NumPy only / with torch | "
             f"{mem.get('estimator_numpy')} / {mem.get('estimator_torch')} MB | ≤ 120 MB | |"
         )
+    if mem.get("controller_probe_locked") is not None:
+        lines.append(
+            f"| controller process loaded, memory locked / not locked (SciPy loaded) | "
+            f"{mem.get('controller_probe_locked')} / {mem.get('controller_probe_unlocked')} MB "
+            f"({mem.get('controller_probe_locked_scipy_loaded')}) | ≤ 150 MB locked | |"
+        )
     lines.append(f"| bytes per stored bin | {r['bytes_per_bin']} | | |")
     lines.append(f"| bins in the benchmark buffer | {u['bins_in_buffer']} | ≥ 100 | |")
-    return "\n".join(lines) + "\n" + loop_table(r) + by_bins_table(u) + serve_table(r)
+    return (
+        "\n".join(lines)
+        + "\n"
+        + loop_table(r)
+        + stages_table(u)
+        + by_bins_table(u)
+        + methods_table(u)
+        + serve_table(r)
+    )
+
+
+def _causes(c: dict[str, int] | None) -> str:
+    return ", ".join(f"{k} {v}" for k, v in sorted((c or {}).items())) or "–"
+
+
+def stages_table(u: dict[str, Any]) -> str:
+    """Each stage of an update, p50 / p99 / max (ms), in each loop run."""
+    stages = {k: v for k, v in (u.get("stages") or {}).items() if v}
+    if not stages:
+        return ""
+    runs = list(stages)
+    rows = [
+        "",
+        "## An update's stages (ms, p50 / p99 / max)",
+        "",
+        "| stage | " + " | ".join(runs) + " |",
+        "| --- |" + " --- |" * len(runs),
+    ]
+
+    def cell(run: str, name: str) -> str:
+        v = stages[run].get(name) or {}
+        return f"{v.get('p50')} / {v.get('p99')} / {v.get('max')}"
+
+    for name in next(iter(stages.values())):
+        rows.append(f"| {name} | " + " | ".join(cell(run, name) for run in runs) + " |")
+    return "\n".join(rows) + "\n"
+
+
+def methods_table(u: dict[str, Any]) -> str:
+    """Every registry method's compute per update (K = 4) against the buffer's size."""
+    methods = [m for m in METHODS if isinstance(u.get(m), dict)]
+    if not methods:
+        return ""
+    sizes = list(u[methods[0]]["by_bins"])
+    rows = [
+        "",
+        "## Update compute by method (K = 4, p50 / p99 ms) against the buffer's size",
+        "",
+        "| method | " + " | ".join(f"{n} bins" for n in sizes) + " |",
+        "| --- |" + " --- |" * len(sizes),
+    ]
+    for m in methods:
+        by = u[m]["by_bins"]
+        rows.append(
+            f"| {m} | "
+            + " | ".join(f"{by[n]['p50']:.2f} / {by[n]['p99']:.2f}" for n in sizes)
+            + " |"
+        )
+    return "\n".join(rows) + "\n"
 
 
 def _sched(sc: dict[str, Any] | None) -> str:
@@ -833,6 +1006,7 @@ def loop_table(r: dict[str, Any]) -> str:
     for name, get, target in (
         ("missed deadlines", lambda lp: f"{lp['missed_deadlines']} of {lp['ticks']}", "0"),
         ("missed, unexplained by the canary", lambda lp: lp.get("missed_unexplained"), "0"),
+        ("missed deadlines' causes", lambda lp: _causes(lp.get("miss_causes")), ""),
         ("period jitter p99 (ms)", lambda lp: lp["period_jitter_p99_ms"], "≤ 0.5 loaded"),
         ("canary lateness p99 (ms)", can, ""),
         ("CPU time the hypervisor took (steal, %)", lambda lp: lp.get("host_steal_pct"), "0"),
@@ -885,6 +1059,11 @@ def serve_table(r: dict[str, Any]) -> str:
         f"| trial length, parallel GET /api/status | {sv['duration_s']} s, {sv['parallel']} | |\n"
         f"| status requests answered (non-2xx) | {sv['requests']} ({sv['errors']}) | |\n"
         f"| missed deadlines | {sv['missed_deadlines']} of {sv['ticks']} | 0 |\n"
+        f"| missed deadlines' causes | {_causes(sv.get('miss_causes'))} | |\n"
+        f"| update end to end p50 / p99 / max | "
+        f"{(sv.get('adaptation_latency_ms') or {}).get('p50')} / "
+        f"{(sv.get('adaptation_latency_ms') or {}).get('p99')} / "
+        f"{(sv.get('adaptation_latency_ms') or {}).get('max')} ms | max ≤ 50 ms |\n"
         f"| motor watchdog trips | {sv['watchdog_trips']} | 0 |\n"
         f"| scheduling | {_sched(sv.get('scheduling'))} | fifo |\n"
     )

@@ -184,4 +184,6 @@ def bench_serve_load(
         "watchdog_trips": len(trips) if isinstance(trips, list) else trips,
         "scheduling": loop.get("scheduling"),
         "adaptation_latency_ms": (summary.get("adaptation") or {}).get("latency_ms"),
+        "adaptation_stages_ms": (summary.get("adaptation") or {}).get("stages_ms"),
+        "miss_causes": loop.get("miss_causes"),
     }

@@ -789,7 +789,7 @@ class ControlLoop:
 
     def _on_gc(self, phase: str, info: dict[str, int]) -> None:
         """gc.callbacks: the span of every collection while the loop runs."""
-        now = time.monotonic()
+        now = self.clock()
         if phase == "start":
             self._gc_start = now
         elif math.isfinite(self._gc_start):

@@ -382,7 +382,8 @@ class LoopStats:
         self.jitter = StreamingHistogram()
         self.compute = StreamingHistogram()
         self.latency = StreamingHistogram()
-        self.stages = {name: StreamingHistogram() for name in UPDATE_STAGES}
+        # Stages at 5 %: a few kB each (the update itself is a few a minute).
+        self.stages = {name: StreamingHistogram(1e-3, 1e5, 0.05) for name in UPDATE_STAGES}
         self.recent_periods = RingBuffer(recent_ticks)
         self.recent_compute = RingBuffer(recent_ticks)
         self.errors = PhaseErrorWindows(rate_hz)

@@ -129,6 +129,13 @@ def test_loop_adapts_through_the_worker_and_phase_error_falls(models: list[TCN])
     assert s["heel_strikes"] == {"left": hs[0], "right": hs[1]}
     assert s["adaptation"]["updates"] >= (hs.sum() // 3) - 4
     assert s["phase_vs_truth"]["late_rmse_pct"] < s["phase_vs_truth"]["early_rmse_pct"]
+    # Every update's stages were stamped; without the runtime's relay its hops are not.
+    stages = s["adaptation"]["stages_ms"]
+    n = s["adaptation"]["updates"]
+    for name in ("trigger", "to_adaptation", "features", "ranking", "solve", "pack", "apply"):
+        assert stages[name]["n"] == n, name
+    assert stages["to_relay"]["n"] == stages["hand_back"]["n"] == 0
+    assert stages["solve"]["p50"] > 0.0
     assert s["max_abs_torque_nm"] <= cfg.control.torque_limit_nm
 
 
