@@ -186,27 +186,26 @@ def fill_short_gaps(window: FloatArray, max_gap: int) -> FloatArray:
 
 def _stages_ms(res: HeadUpdate, applied_s: float) -> dict[str, float]:
     """An update's stages (ms; :data:`controller.control.stats.UPDATE_STAGES`) from its
-    stamps, applied at the tick that started at ``applied_s``; without the runtime's relay
-    (a test's direct queues) the hops through it are NaN and ``apply`` runs from the
+    stamps, applied at the tick that started at ``applied_s``; without the controller's
+    link (a test's direct queues) its two hops are NaN and ``apply`` runs from the
     result's leaving the adaptation."""
     st = res.stages
     assert st is not None
-    relayed_job, relayed = st.job_relayed_s, st.result_relayed_s
+    sent_job, got = st.job_link_s, st.result_link_s
     computed = st.features_ms + st.ranking_ms + st.solve_ms
-    back_from = relayed if math.isfinite(relayed) else st.sent_s
     return {
         "trigger": st.trigger_ms,
-        "to_relay": (relayed_job - res.t_trigger_s) * 1e3,
+        "to_link": (sent_job - res.t_trigger_s) * 1e3,
         "to_adaptation": (
-            st.received_s - (relayed_job if math.isfinite(relayed_job) else res.t_trigger_s)
+            st.received_s - (sent_job if math.isfinite(sent_job) else res.t_trigger_s)
         )
         * 1e3,
         "features": st.features_ms,
         "ranking": st.ranking_ms,
         "solve": st.solve_ms,
         "pack": (st.sent_s - st.received_s) * 1e3 - computed,
-        "hand_back": (relayed - st.sent_s) * 1e3,
-        "apply": (applied_s - back_from) * 1e3,
+        "hand_back": (got - st.sent_s) * 1e3,
+        "apply": (applied_s - (got if math.isfinite(got) else st.sent_s)) * 1e3,
     }
 
 
@@ -282,6 +281,11 @@ class ControlLoop:
         self._features = np.full(
             (2, self.history.capacity, self.estimators[0].model.channels), np.nan, dtype=np.float32
         )
+        # Which ticks fed the estimator (NaN features where it was fed but not yet full:
+        # a trial's first window): a job whose every tick was fed carries its features
+        # from the first whole window on (the trial's first updates too, which otherwise
+        # were computed again in the adaptation process: 10-14 ms, an update a tick late).
+        self._fed = np.zeros((2, self.history.capacity), dtype=bool)
         # Per side: which heel strike triggers an update, what it carries, when it leaves
         # (the offline evaluation walks the same schedule).
         self.schedule = [AdaptationSchedule.from_config(cfg.adaptation) for _ in SIDES]
@@ -343,6 +347,7 @@ class ControlLoop:
         for s in range(2):
             ipsi, contra = reading.hip_deg[s], reading.hip_deg[1 - s]
             self._features[s, row] = np.nan
+            self._fed[s, row] = ok[0] and ok[1]
             if ok[0] and ok[1]:
                 est = self.estimators[s]
                 feats = est.push(ipsi, contra)
@@ -524,7 +529,7 @@ class ControlLoop:
             return
         idx = np.arange(first, bounds[-1] + 1) % self.history.capacity
         feats = self._features[side, idx]
-        if np.all(np.isfinite(feats)):
+        if self._fed[side, idx].all() and np.all(np.isfinite(feats[self.rf - 1 :])):
             feats = feats.copy()
             feats[: self.rf - 1] = np.nan  # only whole-window samples are labelled
         else:
@@ -542,6 +547,7 @@ class ControlLoop:
             task=self.spec.task_label,
             first_tick=first,
             features=feats,
+            trial_id=self.spec.trial_id,
         )
         try:
             self.adapt_jobs.put_nowait(job)
@@ -556,8 +562,8 @@ class ControlLoop:
                 res = self.adapt_results.get_nowait()
             except queue.Empty:
                 return
-            if not isinstance(res, HeadUpdate):
-                continue
+            if not isinstance(res, HeadUpdate) or res.trial_id != self.spec.trial_id:
+                continue  # not an update, or an earlier trial's still in flight
             self._apply_update(res, now_s)
 
     def _apply_update(self, res: HeadUpdate, now_s: float) -> None:

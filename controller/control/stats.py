@@ -338,12 +338,13 @@ class PhaseErrorWindows:
 
 
 #: An update's stages in order (:meth:`LoopStats.update_stages`): the loop building the
-#: job, the job to the runtime's relay and on to the adaptation process, the features,
-#: the ranking and the solve (or Adam) there, packing the result, the result back through
-#: the relay, and waiting for (and reaching) the tick that applies it.
+#: job, the job to the controller's link thread and on to the adaptation process
+#: (controller.runtime.adaptation_link), the features, the ranking and the solve (or
+#: Adam) there, packing the result, the result back to the controller's link, and
+#: waiting for (and reaching) the tick that applies it.
 UPDATE_STAGES = (
     "trigger",
-    "to_relay",
+    "to_link",
     "to_adaptation",
     "features",
     "ranking",

@@ -99,8 +99,10 @@ class AdaptationJob:
     #: (n, C) float32 frozen-block features of ``hip_deg``'s samples as the loop's
     #: streaming estimator computed them (NaN before the window fills); None: recompute.
     features: NDArray[np.float32] | None = None
-    #: When the runtime's relay passed the job on (monotonic s; NaN: not relayed).
-    t_relayed_s: float = math.nan
+    #: When the controller's link thread sent the job (monotonic s; NaN: not linked).
+    t_link_s: float = math.nan
+    #: The trial the job is of (an earlier trial's job still in flight is skipped).
+    trial_id: int = 0
     #: The loop's time building the job before ``t_trigger_s`` (ms).
     trigger_ms: float = 0.0
 
@@ -131,6 +133,8 @@ class HeadUpdate:
     bin_table: tuple[BinInfo, ...] = ()
     #: The update's way, for its stages (``UpdateStages``; monotonic s or ms).
     stages: UpdateStages | None = None
+    #: The job's trial (the loop applies only its own trial's updates).
+    trial_id: int = 0
 
 
 @dataclass(frozen=True)
@@ -140,16 +144,16 @@ class UpdateStages:
 
     #: The loop's time building the job (ms).
     trigger_ms: float
-    #: The job through the runtime's relay (NaN: not relayed) and into adaptation (s).
-    job_relayed_s: float
+    #: The job handed to the controller's link thread (NaN: no link) and into adaptation (s).
+    job_link_s: float
     received_s: float
     #: Computing: the features and labels, the replay ranking, the solve or Adam (ms).
     features_ms: float
     ranking_ms: float
     solve_ms: float
-    #: The result leaving the adaptation process, and through the runtime's relay (s).
+    #: The result leaving the adaptation process, and reaching the controller's link (s).
     sent_s: float
-    result_relayed_s: float = math.nan
+    result_link_s: float = math.nan
 
 
 @dataclass(frozen=True)
@@ -180,6 +184,10 @@ class ResetAdaptation:
 
     method: str
     snapshots: tuple[bytes, bytes] | None = None
+    #: The controller process's adaptation link (controller.runtime.adaptation_link) to
+    #: take jobs from (None: the one it has); the trial whose jobs it takes (None: any).
+    link: str | None = None
+    trial_id: int | None = None
 
 
 # --- telemetry --------------------------------------------------------------------------

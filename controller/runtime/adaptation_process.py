@@ -10,6 +10,10 @@ after trial. Messages (all in :mod:`controller.core.messages`):
   history, and the bounding heel strikes);
 - ``results``: :class:`HeadUpdate` (new head weights for that side, and what the update
   did);
+- as a process, ``jobs`` and ``results`` are one
+  :class:`~controller.runtime.adaptation_link.AdaptationLink`, straight to the controller
+  process (its address at the start and in each :class:`ResetAdaptation`); jobs of a
+  trial other than the reset's are skipped;
 - ``replies``: :class:`Ready` once loaded, :class:`SnapshotReply` to each request.
 
 It blocks on the job queue (woken by data, no polling interval) and looks at the control
@@ -56,6 +60,7 @@ from controller.core.messages import (
 )
 from controller.estimator.frozen import FrozenTCN, load_frozen_models, stream_features
 from controller.runtime import realtime
+from controller.runtime.adaptation_link import AdaptationLink
 from controller.runtime.workers import parent_alive
 
 SIDES = ("left", "right")
@@ -113,9 +118,16 @@ class AdaptationService:
         self.models = load_frozen_models(path, expect=cfg.estimator)
         self.manifold = GaitManifold.load(path / "manifold.json")
         self.adapters = _timed(build_adapters(cfg, self.models, cfg.adaptation.method))
+        #: The trial whose jobs are taken (None: any; ResetAdaptation sets it).
+        self.trial_id: int | None = None
 
     def reset(self, msg: ResetAdaptation) -> None:
         self.adapters = _timed(build_adapters(self.cfg, self.models, msg.method, msg.snapshots))
+        self.trial_id = msg.trial_id
+
+    def takes(self, job: AdaptationJob) -> bool:
+        """Whether ``job`` is of the current trial (an earlier one's is skipped)."""
+        return self.trial_id is None or job.trial_id == self.trial_id
 
     def snapshot(self) -> SnapshotReply:
         left, right = (a.snapshot() for a in self.adapters)
@@ -155,6 +167,7 @@ class AdaptationService:
             w=ad.w.copy(),
             b=ad.b.copy(),
             tick=job.tick,
+            trial_id=job.trial_id,
             t_trigger_s=job.t_trigger_s,
             accepted=res.accepted,
             compute_ms=(time.perf_counter() - t0) * 1e3,
@@ -177,7 +190,7 @@ class AdaptationService:
             ),
             stages=UpdateStages(
                 trigger_ms=job.trigger_ms,
-                job_relayed_s=job.t_relayed_s,
+                job_link_s=job.t_link_s,
                 received_s=received,
                 features_ms=(t_features - t0) * 1e3,
                 ranking_ms=ranking_s * 1e3,
@@ -230,11 +243,13 @@ def serve_adaptation(
                 return
             if isinstance(cmd, ResetAdaptation):
                 service.reset(cmd)
+                if isinstance(jobs, AdaptationLink):
+                    jobs.connect(cmd.link)
             elif isinstance(cmd, SnapshotRequest):
                 replies.put(service.snapshot())
         try:
             job = jobs.get(timeout=0.05)
         except queue.Empty:
             continue
-        if isinstance(job, AdaptationJob):
+        if isinstance(job, AdaptationJob) and service.takes(job):
             results.put(service.update(job))

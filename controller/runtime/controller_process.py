@@ -59,6 +59,7 @@ from controller.hardware.exo import CanExoskeleton
 from controller.hardware.sensors import DEFAULT_TRUTH_ID
 from controller.recording.recorder import Recorder, RecordingError, RecordingStats, trial_metadata
 from controller.runtime import realtime
+from controller.runtime.adaptation_link import ControllerLink
 from controller.runtime.devices import describe_bus
 from controller.runtime.workers import parent_alive
 
@@ -129,8 +130,7 @@ def serve_controller(
     cfg: Config,
     commands: RecvQueue,
     events: SendQueue,
-    jobs: SendQueue,
-    results: RecvQueue,
+    link_address: str,
     telemetry: SendQueue,
     stop: Flag,
     estop: Flag,
@@ -138,6 +138,9 @@ def serve_controller(
     tick_clock: Any | None = None,
 ) -> None:
     t0 = time.monotonic()
+    # The adaptation process connects here (controller.runtime.adaptation_link): the
+    # loop's jobs and updates never cross the runtime's process.
+    link = ControllerLink(link_address)
     models = load_estimators(cfg)
     profiles = TorqueProfiles.load(cfg.resolve(cfg.paths.torque_profiles_dir), torque_limit_nm(cfg))
     # Real-time service for this thread (the loop's) and every thread it starts later;
@@ -152,6 +155,7 @@ def serve_controller(
     while True:
         if not parent_alive(parent_pid):
             keeper.close()
+            link.close()
             return
         try:
             cmd = commands.get(timeout=0.2)
@@ -159,18 +163,20 @@ def serve_controller(
             continue
         if isinstance(cmd, Shutdown):
             keeper.close()
+            link.close()
             return
         if not isinstance(cmd, StartTrial):
             continue
         plan = cmd.plan
+        link.drain()  # nothing of an earlier trial
         try:
             summary = run_plan(
                 cfg,
                 cmd,
                 models,
                 profiles,
-                jobs,
-                results,
+                link.jobs,
+                link.results,
                 telemetry,
                 stop,
                 estop,

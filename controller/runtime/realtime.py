@@ -67,7 +67,7 @@ from typing import Any
 
 POLICIES = ("fifo", "other")
 #: The adaptation process's SCHED_FIFO priority below the loop's: below the loop, which
-#: always preempts it, above all normal work; the runtime's relay threads run one below.
+#: always preempts it, above all normal work.
 ADAPTATION_BELOW_LOOP = 10
 #: GIL switch interval of the real-time processes (apply_scheduling).
 GIL_SWITCH_S = 0.0002
@@ -303,12 +303,6 @@ def adaptation_priority(control: Any) -> int | None:
     if control.rt_policy != "fifo":
         return None
     return max(1, int(control.rt_priority) - ADAPTATION_BELOW_LOOP)
-
-
-def relay_priority(control: Any) -> int | None:
-    """The runtime's adaptation relay threads' priority: one below the adaptation's."""
-    above = adaptation_priority(control)
-    return None if above is None else max(1, above - 1)
 
 
 def promote_above(priority: int, tid: int = 0) -> bool:

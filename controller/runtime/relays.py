@@ -1,17 +1,12 @@
 """The runtime's relay threads: what they forward, between which queues.
 
-- :class:`AdaptationRelay` - the controller's adaptation queues (``jobs`` out,
-  ``results`` in) stay valid for a controller process's life, while the adaptation
-  process behind them may be replaced (a dead one is restarted on fresh queues). Two
-  threads forward, woken by data (no polling interval): jobs to whichever adaptation
-  process is current (:meth:`AdaptationRelay.run_jobs`), head updates back and snapshot
-  replies to whoever asked (:meth:`AdaptationRelay.run_results`). Every put is
-  ``put_nowait``: a job is dropped while adaptation is behind or restarting. Each
-  stamps what it passes on (``AdaptationJob.t_relayed_s``,
-  ``UpdateStages.result_relayed_s``: the update's stages), and both run at
-  ``SCHED_FIFO`` ``priority`` where granted (one below the adaptation process): at
-  normal priority a CPU hog or the server's own load held an update here for tens of
-  ms; the queue feeders they start inherit it.
+- :class:`AdaptationRelay` - the current adaptation process's control and reply queues
+  (a dead one is restarted on fresh queues): its snapshot replies to whoever asked
+  (:meth:`AdaptationRelay.run_replies`, woken by data). Jobs and head updates do not
+  pass here: they go straight between the controller and adaptation processes
+  (:mod:`controller.runtime.adaptation_link`; through this process, the server's, an
+  update waited for its interpreter at each hop: 3.2 s under 200 parallel status
+  requests).
 - :class:`TelemetryRelay` - the controller's telemetry batches of the current trial into
   the runtime's bounded history and its consumer; a gap in the controller's commands
   (seen in a batch's loop health) is raised in the runtime's faults when it happens.
@@ -30,13 +25,10 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import replace
-from multiprocessing.context import BaseContext
 from typing import Any, Protocol
 
 from controller.core.faults import FaultKind, RuntimeFault
-from controller.core.messages import AdaptationJob, HeadUpdate, SnapshotReply, TelemetryBatch
-from controller.runtime import realtime
+from controller.core.messages import SnapshotReply, TelemetryBatch
 from controller.runtime.canary import CanaryMonitor, CanaryProcess
 
 log = logging.getLogger(__name__)
@@ -59,36 +51,22 @@ def receive(q: Any, timeout_s: float) -> Any | None:
 
 
 class AdaptationRelay:
-    """Controller <-> the current adaptation process (see the module docstring)."""
+    """The current adaptation process's control and replies (see the module docstring)."""
 
     def __init__(
-        self,
-        ctx: BaseContext,
-        closing: threading.Event,
-        on_snapshot: Callable[[SnapshotReply], None],
-        priority: int | None = None,
+        self, closing: threading.Event, on_snapshot: Callable[[SnapshotReply], None]
     ) -> None:
-        self._ctx, self._closing, self._on_snapshot = ctx, closing, on_snapshot
-        #: SCHED_FIFO priority of the relay threads (None: they stay at normal priority).
-        self.priority = priority
+        self._closing, self._on_snapshot = closing, on_snapshot
         self._lock = threading.Lock()
-        #: The controller's queues (see :meth:`renew`).
-        self.jobs: Any = ctx.Queue(maxsize=8)
-        self.results: Any = ctx.Queue(maxsize=64)
-        #: The current adaptation process's queues: control, jobs, results, replies.
+        #: The current adaptation process's queues: control, replies.
         self._ad: dict[str, Any] = {}
         #: Snapshot replies, for whoever asked (:meth:`take_reply`).
         self.snapshot_replies: queue.Queue[SnapshotReply] = queue.Queue()
 
-    def renew(self) -> None:
-        """Fresh controller queues, for a replacement controller process (a killed one
-        may have died holding a queue's lock)."""
-        self.jobs, self.results = self._ctx.Queue(maxsize=8), self._ctx.Queue(maxsize=64)
-
-    def attach(self, control: Any, jobs: Any, results: Any, replies: Any) -> None:
+    def attach(self, control: Any, replies: Any) -> None:
         """The queues of the adaptation process that is current from now on."""
         with self._lock:
-            self._ad = {"control": control, "jobs": jobs, "results": results, "replies": replies}
+            self._ad = {"control": control, "replies": replies}
 
     def control(self) -> Any | None:
         """The current adaptation process's command queue (None: none started)."""
@@ -100,60 +78,18 @@ class AdaptationRelay:
             while True:
                 self.snapshot_replies.get_nowait()
 
-    def _raise(self) -> None:
-        if self.priority is not None:
-            realtime.promote_above(self.priority - 1)
-
-    def run_jobs(self) -> None:
-        """Controller -> adaptation, woken by data (no polling interval)."""
-        self._raise()
-        while not self._closing.is_set():
-            try:
-                job = self.jobs.get(timeout=0.2)
-            except queue.Empty:
-                continue
-            except (EOFError, OSError, ValueError):
-                return
-            if not isinstance(job, AdaptationJob):
-                continue
-            with self._lock:
-                target = self._ad.get("jobs")
-            if target is not None:
-                with contextlib.suppress(queue.Full):
-                    target.put_nowait(
-                        replace(job, t_relayed_s=time.monotonic())
-                    )  # dropped if adaptation is behind or restarting
-
-    def run_results(self) -> None:
-        """Adaptation -> controller (and snapshot replies to whoever asked)."""
-        self._raise()
+    def run_replies(self) -> None:
+        """Snapshot replies of the current adaptation process to whoever asked."""
         while not self._closing.is_set():
             with self._lock:
-                results, replies = self._ad.get("results"), self._ad.get("replies")
-            if results is None:
-                time.sleep(0.05)
-                continue
-            try:
-                msg = results.get(timeout=0.1)
-            except queue.Empty:
-                msg = None
-            except (EOFError, OSError, ValueError):
-                time.sleep(0.05)
-                continue
-            if isinstance(msg, HeadUpdate):
-                if msg.stages is not None:
-                    stamped = replace(msg.stages, result_relayed_s=time.monotonic())
-                    msg = replace(msg, stages=stamped)
-                with contextlib.suppress(queue.Full):
-                    self.results.put_nowait(msg)
+                replies = self._ad.get("replies")
             if replies is None:
+                time.sleep(0.05)
                 continue
-            with contextlib.suppress(queue.Empty, EOFError, OSError, ValueError):
-                while True:
-                    reply = replies.get_nowait()
-                    if isinstance(reply, SnapshotReply):
-                        self._on_snapshot(reply)
-                        self.snapshot_replies.put(reply)
+            reply = receive(replies, 0.1)
+            if isinstance(reply, SnapshotReply):
+                self._on_snapshot(reply)
+                self.snapshot_replies.put(reply)
 
 
 class _StallTrial(Protocol):

@@ -6,8 +6,10 @@ all drive trials through one :class:`Runtime`::
     Runtime (caller's process)                       controller process (warm)
       device link ── prepares the bus ─────────►       waits for StartTrial; per trial:
       start / stop / estop / clear / snapshot          bus, exoskeleton, recorder, 100 Hz loop
-      relay threads ◄── AdaptationJob / HeadUpdate ──► adaptation process (warm)
-      telemetry thread ◄── TelemetryBatch                   Algorithm 1, one adapter per side
+      control, snapshots ──────────────────────►       adaptation process (warm) ◄─┐
+      telemetry thread ◄── TelemetryBatch               Algorithm 1, one per side      │
+                                  controller ◄── AdaptationJob / HeadUpdate ───────────┘
+                                  (adaptation link: a socket of the controller's own)
 
 **Warm.** The controller and adaptation processes are started (and load their models)
 once, when the runtime opens; a trial start sends them a message. A trial therefore
@@ -16,8 +18,9 @@ starts in well under a second instead of paying interpreter start-up and model l
 **States.** ``idle -> starting -> running -> stopping -> idle`` (:class:`RuntimePhase`).
 One trial at a time: :meth:`reserve` is the only way in, and a second caller is refused
 at once (:class:`RuntimeBusy`) rather than queued behind the first. The transitions are
-:class:`controller.runtime.trial_phases.TrialPhases`; the relay threads (adaptation jobs and
-updates, telemetry, the canary) are in :mod:`controller.runtime.relays`; the processes are
+:class:`controller.runtime.trial_phases.TrialPhases`; the relay threads (snapshot replies,
+telemetry, the canary) are in :mod:`controller.runtime.relays`; an update never crosses
+this process (:mod:`controller.runtime.adaptation_link`); the processes are
 spawned, waited for and ended by :class:`controller.runtime.workers.WorkerProcess`.
 
 **E-STOP always wins.** :meth:`estop` sets a latch and an event shared with the
@@ -29,9 +32,10 @@ stop. The controller checks the event before it enables the motors and on every 
 earlier command is ever released.
 
 **Faults.** A controller process that dies: the motors' CAN watchdog zeroes torque; the
-trial ends ``faulted`` and a fresh controller process is started. An adaptation process
-that dies is replaced on fresh queues (its relay threads switch over), restored from the
-latest snapshot; the loop keeps its weights and deadlines meanwhile.
+trial ends ``faulted`` and a fresh controller process is started (at a new link address,
+which the next :class:`ResetAdaptation` gives the adaptation process). An adaptation
+process that dies is replaced on fresh queues, connects to the controller's link, and is
+restored from the latest snapshot; the loop keeps its weights and deadlines meanwhile.
 
 **Heartbeat.** The controller process beats every 50 ms and its loop stamps every tick
 (shared doubles, no lock). A controller silent for :data:`SILENT_AFTER_S` is known (status
@@ -55,7 +59,9 @@ import math
 import multiprocessing
 import os
 import queue
+import shutil
 import signal
+import tempfile
 import threading
 import time
 from collections import deque
@@ -85,7 +91,6 @@ from controller.core.messages import (
 from controller.core.spec import TrialSpec
 from controller.core.summary import TrialSummary
 from controller.core.tasks import Task
-from controller.runtime import realtime
 from controller.runtime.canary import CanaryMonitor, CanaryProcess
 from controller.runtime.devices import (
     Connection,
@@ -249,8 +254,7 @@ def _controller_main(
     cfg: Config,
     commands: Any,
     events: Any,
-    jobs: Any,
-    results: Any,
+    link: str,
     telemetry: Any,
     stop: Any,
     estop: Any,
@@ -270,17 +274,17 @@ def _controller_main(
     threading.stack_size(THREAD_STACK_BYTES)
     start_heartbeat(beat)
     serve_controller(
-        cfg, commands, events, jobs, results, telemetry, stop, estop, parent_pid, tick_clock=tick
+        cfg, commands, events, link, telemetry, stop, estop, parent_pid, tick_clock=tick
     )
 
 
-def _adaptation_main(
-    cfg: Config, control: Any, jobs: Any, results: Any, replies: Any, parent_pid: int
-) -> None:
+def _adaptation_main(cfg: Config, control: Any, link: str, replies: Any, parent_pid: int) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    from controller.runtime.adaptation_link import AdaptationLink
     from controller.runtime.adaptation_process import serve_adaptation
 
-    serve_adaptation(cfg, control, jobs, results, replies, parent_pid, own_process=True)
+    jobs = AdaptationLink(link)
+    serve_adaptation(cfg, control, jobs, jobs, replies, parent_pid, own_process=True)
 
 
 def miss_causes(
@@ -368,9 +372,12 @@ class Runtime:
         self._stop = SharedFlag(ctx_)
         # The controller's adaptation queues: new with each controller process; the
         # relay threads forward them to whichever adaptation process is current.
-        self._relay = AdaptationRelay(
-            ctx_, self._closing, self._on_snapshot, priority=realtime.relay_priority(cfg.control)
-        )
+        self._relay = AdaptationRelay(self._closing, self._on_snapshot)
+        #: Where each controller process listens for the adaptation process (a new
+        #: address per controller process: controller.runtime.adaptation_link).
+        self._link_dir = tempfile.mkdtemp(prefix="hipexo-link-")
+        self._link_n = 0
+        self.link_address = ""
         self._telemetry = TelemetryRelay(
             self._closing, lambda: self._phases.trial, self.telemetry, self.faults, on_telemetry
         )
@@ -406,8 +413,7 @@ class Runtime:
             self._start_adaptation(None, "manifold_replay")
         for target, name in (
             (self._watch_controller, "runtime-controller"),
-            (self._relay.run_jobs, "runtime-jobs"),
-            (self._relay.run_results, "runtime-results"),
+            (self._relay.run_replies, "runtime-replies"),
             (self._telemetry.run, "runtime-telemetry"),
             (lambda: relay_canary(self._closing, self._canary_now), "runtime-canary"),
             (self._supervise, "runtime-supervise"),
@@ -443,6 +449,7 @@ class Runtime:
         if self._canary is not None:
             self._canary.stop()
         self.device.close()
+        shutil.rmtree(self._link_dir, ignore_errors=True)
 
     def __enter__(self) -> Runtime:
         self.open()
@@ -454,8 +461,8 @@ class Runtime:
     def _start_controller(self) -> None:
         ctx = self.ctx
         commands, events, telemetry = ctx.Queue(maxsize=8), ctx.Queue(), ctx.Queue(maxsize=200)
-        if self.controller.process is not None:  # a replacement: fresh adaptation queues too
-            self._relay.renew()
+        self._link_n += 1
+        link = os.path.join(self._link_dir, f"controller-{self._link_n}.sock")
         beat = Heartbeat(ctx)
         tick = ctx.RawValue("d", 0.0)
         t0 = time.monotonic()
@@ -466,8 +473,7 @@ class Runtime:
                 self.cfg,
                 commands,
                 events,
-                self._relay.jobs,
-                self._relay.results,
+                link,
                 telemetry,
                 self._stop,
                 self._estop,
@@ -480,6 +486,7 @@ class Runtime:
         self._wait_ready(events, proc, "controller")
         self.load_ms["controller"] = round((time.monotonic() - t0) * 1e3, 1)
         self._commands, self._events, self._telemetry.source = commands, events, telemetry
+        self.link_address = link
         with self._lock:
             self.controller.beat, self.controller.tick = beat, tick
             self.controller.silent_since = None
@@ -487,20 +494,21 @@ class Runtime:
 
     def _start_adaptation(self, snapshots: tuple[bytes, bytes] | None, method: str) -> None:
         ctx = self.ctx
-        control, jobs = ctx.Queue(maxsize=8), ctx.Queue(maxsize=8)
-        results, replies = ctx.Queue(maxsize=64), ctx.Queue(maxsize=8)
+        control, replies = ctx.Queue(maxsize=8), ctx.Queue(maxsize=8)
         t0 = time.monotonic()
         proc = WorkerProcess(
             ctx,
             _adaptation_main,
-            (self.cfg, control, jobs, results, replies, os.getpid()),
+            (self.cfg, control, self.link_address, replies, os.getpid()),
             "hipexo-adaptation",
         ).start()
         self._wait_ready(replies, proc, "adaptation")
         self.load_ms["adaptation"] = round((time.monotonic() - t0) * 1e3, 1)
         if snapshots is not None:
-            control.put(ResetAdaptation(method, snapshots))
-        self._relay.attach(control, jobs, results, replies)
+            trial = self._phases.trial
+            trial_id = trial.plan.trial_id if trial is not None else None
+            control.put(ResetAdaptation(method, snapshots, self.link_address, trial_id))
+        self._relay.attach(control, replies)
         with self._lock:
             self.adaptation.process = proc
 
@@ -611,7 +619,7 @@ class Runtime:
                 return self._finish_without_start(trial, TrialState.ABORTED, "e-stop")
             self._check_workers()
             if self.with_adaptation and plan.spec.adapt:
-                self._reset_adaptation(plan.spec.method, snapshots)
+                self._reset_adaptation(plan.spec.method, snapshots, plan.trial_id)
             t_prep = time.monotonic()
             try:
                 trial.connection = self.device.prepare(plan)
@@ -619,7 +627,6 @@ class Runtime:
                 raise StartFailed(str(exc)) from None
             trial.prepare_ms = round((time.monotonic() - t_prep) * 1e3, 1)
             self._stop.clear()
-            _drain(self._relay.results)
             try:
                 self._commands.put(
                     StartTrial(self._with_connection(plan, trial), requested_at), timeout=1.0
@@ -657,13 +664,15 @@ class Runtime:
         if self.controller.process is None or not self.controller.process.is_alive():
             raise StartFailed("the controller process is not running")
 
-    def _reset_adaptation(self, method: str, snapshots: tuple[bytes, bytes] | None) -> None:
+    def _reset_adaptation(
+        self, method: str, snapshots: tuple[bytes, bytes] | None, trial_id: int
+    ) -> None:
         control = self._relay.control()
         if control is None:
             return
-        _drain(self._relay.jobs)
         try:
-            control.put(ResetAdaptation(method, snapshots), timeout=1.0)
+            reset = ResetAdaptation(method, snapshots, self.link_address, trial_id)
+            control.put(reset, timeout=1.0)
         except queue.Full:
             raise StartFailed(
                 "the adaptation process does not answer (it is replaced if it has died); "

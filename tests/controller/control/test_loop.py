@@ -134,7 +134,7 @@ def test_loop_adapts_through_the_worker_and_phase_error_falls(models: list[TCN])
     n = s["adaptation"]["updates"]
     for name in ("trigger", "to_adaptation", "features", "ranking", "solve", "pack", "apply"):
         assert stages[name]["n"] == n, name
-    assert stages["to_relay"]["n"] == stages["hand_back"]["n"] == 0
+    assert stages["to_link"]["n"] == stages["hand_back"]["n"] == 0
     assert stages["solve"]["p50"] > 0.0
     assert s["max_abs_torque_nm"] <= cfg.control.torque_limit_nm
 
@@ -389,3 +389,34 @@ def test_a_window_with_a_bad_sample_is_sent_without_features(models: list[TCN]) 
     covering = [j for j, (a, b) in zip(sent, spans, strict=True) if a <= 1000 < b]
     assert covering and all(j.features is None for j in covering)
     assert any(j.features is not None for j in sent)
+
+
+def test_an_earlier_trials_update_is_not_applied(models: list[TCN]) -> None:
+    from controller.core.messages import HeadUpdate
+
+    rec = gait.simulate(gait.make_subject("hemiplegic", 2), [gait.Segment("LG", 0.6, 2)], 2)
+    results: queue.Queue = queue.Queue()
+    exo = ScriptedExo(rec)
+    loop = _loop(rec, models, exo, adapt_jobs=queue.Queue(), adapt_results=results)
+    w, b = loop.estimators[0].w_head.copy(), loop.estimators[0].b_head.copy()
+    for trial_id in (loop.spec.trial_id + 1, loop.spec.trial_id):
+        results.put(
+            HeadUpdate(
+                0,
+                w + 1.0,
+                b,
+                0,
+                0.0,
+                True,
+                1.0,
+                0,
+                None,
+                (0.0, 0.0, 0.0),
+                (),
+                0.0,
+                trial_id=trial_id,
+            )  # fmt: skip
+        )
+    loop.step(0.0)
+    assert loop.updates == 1  # only this trial's
+    np.testing.assert_allclose(loop.estimators[0].w_head, w + 1.0)
