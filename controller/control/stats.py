@@ -383,8 +383,8 @@ class LoopStats:
         self.jitter = StreamingHistogram()
         self.compute = StreamingHistogram()
         self.latency = StreamingHistogram()
-        # Stages at 5 %: a few kB each (the update itself is a few a minute).
-        self.stages = {name: StreamingHistogram(1e-3, 1e5, 0.05) for name in UPDATE_STAGES}
+        # Stages from 10 µs at 10 % (percentiles within 5 %): 1.4 kB each.
+        self.stages = {name: StreamingHistogram(1e-2, 1e5, 0.1) for name in UPDATE_STAGES}
         self.recent_periods = RingBuffer(recent_ticks)
         self.recent_compute = RingBuffer(recent_ticks)
         self.errors = PhaseErrorWindows(rate_hz)

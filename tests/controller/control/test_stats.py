@@ -207,7 +207,8 @@ def test_memory_is_constant_over_a_four_hour_trial() -> None:
     assert periods.count == ticks - 1 and len(stats.errors) == ticks and log.dropped > 0
     # A growing list would have added ~8 B per value per tick: 11.5 MB per series.
     assert sizes[ticks] == sizes[360_000], sizes
-    assert sizes[ticks] < 200_000
+    # ~195 kB of histograms and buffers, and 12 kB of an update's stage histograms.
+    assert sizes[ticks] < 215_000
     # What the window allocated and kept: the log messages that replaced older ones.
     new_messages = sum(sys.getsizeof(m) for m in list(log.tail)[-(traced_ticks // 300) :])
     assert traced - new_messages < 2048, (traced, new_messages)  # < 0.1 B per tick
