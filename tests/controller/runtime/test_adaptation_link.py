@@ -57,14 +57,19 @@ def address() -> str:
         yield str(Path(d) / "c.sock")
 
 
+def _connect(ctl: ControllerLink, address: str) -> AdaptationLink:
+    """An adaptation end, connected: its first get connects, the controller then knows it."""
+    ad = AdaptationLink(address, authkey=KEY)
+    with pytest.raises(queue.Empty):
+        ad.get(timeout=0.05)
+    _wait(lambda: ctl.connected)
+    return ad
+
+
 def test_jobs_and_updates_go_straight_through_with_their_stamps(address: str) -> None:
     ctl = ControllerLink(address, authkey=KEY)
-    ad = AdaptationLink(address, authkey=KEY)
     try:
-        # The first get connects; the controller's side then knows it.
-        with pytest.raises(queue.Empty):
-            ad.get(timeout=0.05)
-        _wait(lambda: ctl.connected)
+        ad = _connect(ctl, address)
         ctl.jobs.put_nowait(_job())
         got = _get(ad)
         assert isinstance(got, AdaptationJob) and np.isfinite(got.t_link_s)
@@ -78,11 +83,8 @@ def test_jobs_and_updates_go_straight_through_with_their_stamps(address: str) ->
 
 def test_a_replacement_connects_and_the_old_connection_is_hung_up(address: str) -> None:
     ctl = ControllerLink(address, authkey=KEY)
-    old = AdaptationLink(address, authkey=KEY)
     try:
-        with pytest.raises(queue.Empty):
-            old.get(timeout=0.05)
-        _wait(lambda: ctl.connected)
+        old = _connect(ctl, address)
         new = AdaptationLink(address, authkey=KEY)
         with pytest.raises(queue.Empty):
             new.get(timeout=0.05)
@@ -110,11 +112,7 @@ def test_a_sender_dying_mid_message_never_blocks_the_loops_side(address: str) ->
         raw.close()
         _wait(lambda: not ctl.connected)
         assert ctl.results.empty()
-        ad = AdaptationLink(address, authkey=KEY)  # the replacement delivers
-        with pytest.raises(queue.Empty):
-            ad.get(timeout=0.05)
-        _wait(lambda: ctl.connected)
-        ad.put(_update())
+        _connect(ctl, address).put(_update())  # the replacement delivers
         assert isinstance(ctl.results.get(timeout=20), HeadUpdate)
     finally:
         ctl.close()
