@@ -692,6 +692,15 @@ def bench_evaluation(cfg: Config, subjects: int) -> dict[str, Any]:
     }
 
 
+def _measured(section: Callable[[], dict[str, Any]]) -> dict[str, Any]:
+    """A section through ``hipexo serve``, or what stopped it (a start that failed on a
+    loaded host): the rest of the bench is still written."""
+    try:
+        return section()
+    except RuntimeError as exc:
+        return {"error": str(exc)}
+
+
 def run_bench(
     cfg: Config,
     out: Path,
@@ -727,18 +736,18 @@ def run_bench(
     if start_runs:
         from app.bench_start import bench_start
 
-        result["start"] = bench_start(start_runs)
+        result["start"] = _measured(lambda: bench_start(start_runs))
     if serve_s > 0:
         from app.bench_start import bench_serve_load
 
-        result["serve_loaded"] = bench_serve_load(serve_s, serve_parallel)
+        result["serve_loaded"] = _measured(lambda: bench_serve_load(serve_s, serve_parallel))
     result["memory_mb"] = result["loop"].pop("memory_mb")
     result["memory_mb"].update(bench_estimator_memory(models_dir))
     result["memory_mb"].update(bench_controller_memory())
     result["update_latency_ms"]["stages"] = {
         name: result[name].get("adaptation_stages_ms")
         for name in ("loop", "loop_loaded", "serve_loaded")
-        if name in result
+        if result.get(name, {}).get("adaptation_stages_ms")
     }
     result["memory_mb"]["bench_process"] = round(
         resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1
@@ -868,7 +877,9 @@ def table(r: dict[str, Any]) -> str:
         f"{lat.get('p50')} / {lat.get('p99')} ms | p99 ≤ 10 ms | 1.5 ± 0.3 s |"
     )
     start = r.get("start")
-    if start:
+    if start and "error" in start:
+        lines.append(f"| trial start through the API | not measured: {start['error']} | | |")
+    elif start:
         a, f, e = start["answer_ms"], start["first_tick_ms"], start["estop_answer_ms"]
         lines.append(
             f"| trial start through the API: answer / first 100 Hz tick, p50 (max) | "
@@ -1053,6 +1064,9 @@ def serve_table(r: dict[str, Any]) -> str:
     sv = r.get("serve_loaded")
     if not sv:
         return ""
+    if "error" in sv:
+        head = "\n## A trial through hipexo serve under status requests\n\n"
+        return f"{head}not measured: {sv['error']}\n"
     return (
         "\n## A trial through hipexo serve under status requests\n\n"
         "| measure | value | target |\n| --- | --- | --- |\n"
