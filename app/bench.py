@@ -726,7 +726,9 @@ def run_bench(
     result["inference_us"] = bench_inference(baseline.models[0], ticks=inference_ticks, raw=raw)
     result["update_latency_ms"] = bench_updates(cfg, baseline, reps=update_reps, keep=raw)
     result["update_latency_ms"].update(bench_updates_by_bins(cfg, baseline, reps=update_reps))
-    result["update_latency_ms"].update(bench_methods_by_bins(cfg, baseline))
+    result["update_latency_ms"].update(
+        bench_methods_by_bins(cfg, baseline, reps=max(3, update_reps // 3))
+    )
     result["host"] = bench_host(seconds=host_s, raw=raw)
     result["loop"] = bench_loop(cfg, loop_s, out, raw=raw)
     if load:

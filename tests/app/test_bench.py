@@ -7,8 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from app.bench import LOOP_FIELDS, CpuHogs, bench_loop_loaded, run_bench, spread
+from app.bench import BY_BINS, LOOP_FIELDS, CpuHogs, bench_loop_loaded, run_bench, spread
 from app.cli import main
+from controller.adaptation.replay import METHODS
 from controller.core.config import load_config
 
 
@@ -67,6 +68,15 @@ def test_bench_writes_every_measure(tmp_path: Path) -> None:
     # A bin holds two cycles of 80 float32 features: tens of kB.
     assert 20_000 < r["bytes_per_bin"] < 300_000
     assert "| update, cached, K4" in (out / "bench.md").read_text()
+    # Every method of the registry, with the same fields; every miss with a cause.
+    for method in METHODS:
+        by = r["update_latency_ms"][method]["by_bins"]
+        assert set(by) == {str(n) for n in BY_BINS} and {"p50", "p99"} <= set(by["600"])
+    for run in ("loop", "loop_loaded"):
+        causes = r[run]["miss_causes"]
+        assert sum(causes.values()) == r[run]["missed_deadlines"] and "unknown" not in causes
+    assert mem["controller_probe_locked_scipy_loaded"] is False
+    assert 0 < mem["controller_probe_unlocked"] <= mem["controller_probe_locked"]
 
 
 def test_cli_bench_refuses_a_bad_length(capsys: pytest.CaptureFixture[str]) -> None:
