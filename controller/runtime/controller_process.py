@@ -65,6 +65,7 @@ from controller.hardware.exo import CanExoskeleton
 from controller.hardware.sensors import DEFAULT_TRUTH_ID
 from controller.recording.recorder import Recorder, RecordingError, RecordingStats, trial_metadata
 from controller.runtime import realtime
+from controller.runtime.adaptation_link import ControllerLink
 from controller.runtime.devices import describe_bus
 from controller.runtime.workers import parent_alive
 
@@ -115,14 +116,15 @@ def _promote_helpers(scheduling: realtime.Scheduling) -> None:
         realtime.promote_above(scheduling.priority, beat.native_id)
 
 
-def rss_mb(pid: int | None = None) -> float | None:
-    """Resident memory of a process, from /proc (None where unavailable)."""
+def rss_mb(pid: int | None = None, field: str = "VmRSS") -> float | None:
+    """Resident memory of a process (``VmLck``: its locked part), from /proc (None where
+    unavailable)."""
     try:
         status = Path(f"/proc/{pid or os.getpid()}/status").read_text()
     except OSError:
         return None
     for line in status.splitlines():
-        if line.startswith("VmRSS:"):
+        if line.startswith(f"{field}:"):
             return round(int(line.split()[1]) / 1024.0, 1)
     return None
 
@@ -136,8 +138,7 @@ def serve_controller(
     cfg: Config,
     commands: RecvQueue,
     events: SendQueue,
-    jobs: SendQueue,
-    results: RecvQueue,
+    link_address: str,
     telemetry: SendQueue,
     stop: Flag,
     estop: Flag,
@@ -149,6 +150,9 @@ def serve_controller(
     """Serve trials until :class:`Shutdown` (or the parent's death). ``supervisor``: the
     shared double the runtime beats (None: not watched)."""
     t0 = time.monotonic()
+    # The adaptation process connects here (controller.runtime.adaptation_link): the
+    # loop's jobs and updates never cross the runtime's process.
+    link = ControllerLink(link_address)
     models = load_estimators(cfg)
     profiles = TorqueProfiles.load(cfg.resolve(cfg.paths.torque_profiles_dir), torque_limit_nm(cfg))
     # Real-time service for this thread (the loop's) and every thread it starts later;
@@ -163,6 +167,7 @@ def serve_controller(
     while True:
         if not parent_alive(parent_pid):
             keeper.close()
+            link.close()
             return
         try:
             cmd = commands.get(timeout=0.2)
@@ -170,18 +175,20 @@ def serve_controller(
             continue
         if isinstance(cmd, Shutdown):
             keeper.close()
+            link.close()
             return
         if not isinstance(cmd, StartTrial):
             continue
         plan = cmd.plan
+        link.drain()  # nothing of an earlier trial
         try:
             summary = run_plan(
                 cfg,
                 cmd,
                 models,
                 profiles,
-                jobs,
-                results,
+                link.jobs,
+                link.results,
                 telemetry,
                 stop,
                 estop,
@@ -442,7 +449,7 @@ def _complete_summary(
     unknown frames and faults, the plan and the process; a recording that failed after
     the loop ended is the trial's storage fault."""
     summary["start"] = timing
-    summary["memory_mb"] = {"controller": rss_mb()}
+    summary["memory_mb"] = {"controller": rss_mb(), "controller_locked": rss_mb(field="VmLck")}
     summary["recording"] = {
         "path": str(stats.path),
         "messages": stats.total_messages,
@@ -466,6 +473,7 @@ def _complete_summary(
         "pid": os.getpid(),
         "simulator_loaded": sorted(m for m in sys.modules if m.startswith("controller.sim")),
         "torch_loaded": "torch" in sys.modules,
+        "scipy_loaded": "scipy" in sys.modules,
     }
     return summary
 
@@ -515,9 +523,11 @@ def run_guarded(
 
 @contextlib.contextmanager
 def frozen_heap() -> Iterator[None]:
-    """A full garbage collection, then the heap frozen until the trial ends: the objects
-    that exist now (models, buffers, allocated before the first tick) are never scanned
-    again, so a collection inside a tick only walks what the tick allocated.
+    """A full garbage collection, then the heap frozen and automatic collection off
+    until the trial ends: the objects that exist now (models, buffers, allocated before
+    the first tick) are never scanned again, and no collection starts inside a tick (nor
+    in another thread of the process, holding the interpreter the loop waits for): the
+    loop collects between ticks, where it has slack (``ControlLoop.run``).
 
     Entered *before* the motors are enabled: the full collection took ~45 ms with the
     controller's modules and models loaded (more with a trial's objects on a busy host),
@@ -525,9 +535,13 @@ def frozen_heap() -> Iterator[None]:
     past their 50 ms watchdog at every trial's start (a watchdog trip in every summary)."""
     gc.collect()
     gc.freeze()
+    was_enabled = gc.isenabled()
+    gc.disable()
     try:
         yield
     finally:
+        if was_enabled:
+            gc.enable()
         gc.unfreeze()
 
 
