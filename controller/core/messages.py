@@ -99,6 +99,12 @@ class AdaptationJob:
     #: (n, C) float32 frozen-block features of ``hip_deg``'s samples as the loop's
     #: streaming estimator computed them (NaN before the window fills); None: recompute.
     features: NDArray[np.float32] | None = None
+    #: When the controller's link thread sent the job (monotonic s; NaN: not linked).
+    t_link_s: float = math.nan
+    #: The trial the job is of (an earlier trial's job still in flight is skipped).
+    trial_id: int = 0
+    #: The loop's time building the job before ``t_trigger_s`` (ms).
+    trigger_ms: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -125,6 +131,29 @@ class HeadUpdate:
     replayed: tuple[str, ...]
     loss: float
     bin_table: tuple[BinInfo, ...] = ()
+    #: The update's way, for its stages (``UpdateStages``; monotonic s or ms).
+    stages: UpdateStages | None = None
+    #: The job's trial (the loop applies only its own trial's updates).
+    trial_id: int = 0
+
+
+@dataclass(frozen=True)
+class UpdateStages:
+    """Where an update's time went, stamped on its way (every clock is
+    ``time.monotonic``, one clock for every process on Linux)."""
+
+    #: The loop's time building the job (ms).
+    trigger_ms: float
+    #: The job handed to the controller's link thread (NaN: no link) and into adaptation (s).
+    job_link_s: float
+    received_s: float
+    #: Computing: the features and labels, the replay ranking, the solve or Adam (ms).
+    features_ms: float
+    ranking_ms: float
+    solve_ms: float
+    #: The result leaving the adaptation process, and reaching the controller's link (s).
+    sent_s: float
+    result_link_s: float = math.nan
 
 
 @dataclass(frozen=True)
@@ -155,6 +184,10 @@ class ResetAdaptation:
 
     method: str
     snapshots: tuple[bytes, bytes] | None = None
+    #: The controller process's adaptation link (controller.runtime.adaptation_link) to
+    #: take jobs from (None: the one it has); the trial whose jobs it takes (None: any).
+    link: str | None = None
+    trial_id: int | None = None
 
 
 # --- telemetry --------------------------------------------------------------------------
