@@ -69,7 +69,13 @@ class RepeatFilter(logging.Filter):
 
     @staticmethod
     def _key(record: logging.LogRecord) -> tuple[Any, ...]:
-        first = str(record.msg).split("\n", 1)[0]
+        # The message as written (arguments in): two warnings of one template with other
+        # words are two shapes; numbers (descriptors, ports, counts) do not make a new one.
+        try:
+            text = record.getMessage()
+        except Exception:  # a record whose arguments do not fit its template
+            text = str(record.msg)
+        first = text.split("\n", 1)[0]
         exc = record.exc_info[1] if record.exc_info else None
         return (
             record.name,

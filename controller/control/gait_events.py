@@ -94,6 +94,7 @@ from pathlib import Path
 from typing import Any, NamedTuple, TypedDict
 
 import numpy as np
+import numpy.ma  # noqa: F401  (NumPy imports it lazily in a function the labels use: at load, never in a tick)
 from numpy.typing import NDArray
 
 IntArray = NDArray[np.int64]

@@ -45,8 +45,11 @@ def _visit(c: httpx.Client, code: str) -> tuple[int, int]:
 def _start(c: httpx.Client, sess: int) -> dict[str, Any]:
     """A started trial. A start the loaded host made miss a motor's reply deadline (503,
     the device) is tried again: these tests are about storage, not about timing."""
+    # Assisting from the first strides (the assist gate's start-up hold is tested on its
+    # own): a storage fault must meet torque to fade.
+    body = {"task": "LG", "speed_mps": 1.0, "assist_gating": False}
     for _ in range(3):
-        r = c.post(f"/api/sessions/{sess}/trials", json={"task": "LG", "speed_mps": 1.0})
+        r = c.post(f"/api/sessions/{sess}/trials", json=body)
         if r.status_code != 503 or "database" in r.text:
             break
         time.sleep(3.0)

@@ -51,7 +51,10 @@ def _wait(predicate: Any, seconds: float, what: str) -> Any:
 def _start_trial(c: httpx.Client, code: str) -> dict[str, Any]:
     sid = c.post("/api/subjects", json={"code": code}).json()["id"]
     sess = c.post(f"/api/subjects/{sid}/sessions", json={}).json()
-    r = c.post(f"/api/sessions/{sess['id']}/trials", json={"task": "LG", "speed_mps": 1.0})
+    # Assisting from the first strides (the assist gate's start-up hold is tested on its
+    # own): a lost supervisor must meet torque to fade.
+    body = {"task": "LG", "speed_mps": 1.0, "assist_gating": False}
+    r = c.post(f"/api/sessions/{sess['id']}/trials", json=body)
     assert r.status_code == 201, r.text
     trial: dict[str, Any] = r.json()
     _wait(lambda: c.get("/api/status").json()["trial"] is not None, 30, "the trial to run")
